@@ -1,0 +1,36 @@
+# Set-up and everyday commands. Every target creates the environment it needs.
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+CAGE := $(VENV)/bin/cage
+# The torch build to install; override for another platform or CUDA version.
+TORCH_SPEC ?= torch==2.14.1 torchvision==0.29.1
+PYTEST_ARGS ?=
+DEMO_DIR ?= outputs/demo
+
+.PHONY: install test demo lint clean
+
+install: $(VENV)/.installed
+
+$(VENV)/.installed: pyproject.toml Makefile
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet $(TORCH_SPEC) -e '.[dev]'
+	touch $@
+
+test: install
+	$(PY) -m pytest -q $(PYTEST_ARGS)
+
+# Until the simulator lands: a synthetic shard set and a few minutes of the CPU preset of CAGE on it.
+demo: install
+	$(CAGE) data synthetic --out $(DEMO_DIR)/shards --episodes 24 --frames 40 --overwrite true
+	$(CAGE) fit --config experiments/transport.yaml --config experiments/presets/cpu.yaml \
+		--data.shards $(DEMO_DIR)/shards --trainer.max_epochs 6 --trainer.check_val_every_n_epoch 3 \
+		--trainer.default_root_dir $(DEMO_DIR)/runs
+
+lint: install
+	$(VENV)/bin/ruff check cage tests
+	$(VENV)/bin/ruff format --check cage tests
+
+clean:
+	rm -rf $(VENV) outputs runs mlruns mlflow.db .pytest_cache

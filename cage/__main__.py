@@ -1,0 +1,5 @@
+import sys
+
+from cage.cli import main
+
+sys.exit(main())

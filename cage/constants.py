@@ -1,0 +1,33 @@
+"""Batch keys and fixed sizes shared by the data side and the policies.
+
+A batch served by `DemoDataModule` is a dict with these keys (B: batch, T_o: observation horizon,
+T_a: action horizon, S: the policy's image size):
+
+- ``IMAGES``: dict camera -> uint8 (B, T_o, 3, S, S), RGB, augmented during training.
+- ``DEPTH``: dict camera -> float32 (B, T_o, H, W), metres, full resolution (only when requested).
+- ``INTRINSICS``: dict camera -> float32 (B, 3, 3) (only with depth).
+- ``EXTRINSICS``: dict camera -> float32 (B, 4, 4) camera-to-robot-base (only with depth, when known).
+- ``PROPRIO``: float32 (B, T_o, 10), normalized like the actions.
+- ``ACTION``: float32 (B, T_a, 10), normalized (cage.data.actions.ActionCodec).
+- ``ACTION_IS_PAD``: bool (B, T_a), True where the window ran past the episode end.
+- ``REFERENCE_POSE``: float32 (B, 4, 4), absolute TCP pose at the last observation step, robot frame.
+- ``EPISODE_INDEX``, ``FRAME_INDEX``: int64 (B,), where the window's last observation comes from.
+"""
+
+IMAGES = "images"
+DEPTH = "depth"
+INTRINSICS = "intrinsics"
+EXTRINSICS = "extrinsics"
+PROPRIO = "proprio"
+ACTION = "action"
+ACTION_IS_PAD = "action_is_pad"
+REFERENCE_POSE = "reference_pose"
+EPISODE_INDEX = "episode_index"
+FRAME_INDEX = "frame_index"
+
+# xyz (3) + rot6d (6) + gripper width (1), for both actions and proprioception.
+ACTION_DIM = 10
+PROPRIO_DIM = 10
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)

@@ -1,0 +1,1 @@
+"""Data: episodes, shards, windows, action codec and the DemoDataModule."""

@@ -1,0 +1,180 @@
+"""Pose math and the action codec: the one place where actions are represented and normalized.
+
+A pose is 10-D everywhere in cage: xyz in metres (3), the rotation as rot6d (6), the gripper width in
+metres (1), in the robot base frame. rot6d holds the first two *rows* of the rotation matrix and is
+decoded by Gram-Schmidt, as the official CAGE code does.
+
+`ActionCodec` maps such poses to the normalized space a policy is trained in and back. It is an
+``nn.Module`` only so that its bounds travel with the policy's state dict; it has no parameters.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Literal
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from cage.constants import ACTION_DIM
+
+# Workspace bounds of the official CAGE code (utils/constants.py), used when nothing else is known.
+DEFAULT_WORKSPACE_LOW = (0.0, -0.5, 0.0)
+DEFAULT_WORKSPACE_HIGH = (1.0, 0.5, 0.3)
+DEFAULT_WIDTH_MAX = 0.11
+
+
+def matrix_to_rot6d(rotation: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) -> (..., 6): the first two rows."""
+    return rotation[..., :2, :].flatten(-2)
+
+
+def rot6d_to_matrix(rot6d: torch.Tensor) -> torch.Tensor:
+    """(..., 6) -> (..., 3, 3) by Gram-Schmidt on the two rows; exact inverse of `matrix_to_rot6d`."""
+    a1, a2 = rot6d[..., :3], rot6d[..., 3:6]
+    b1 = F.normalize(a1, dim=-1)
+    b2 = F.normalize(a2 - (b1 * a2).sum(-1, keepdim=True) * b1, dim=-1)
+    b3 = torch.linalg.cross(b1, b2, dim=-1)
+    return torch.stack([b1, b2, b3], dim=-2)
+
+
+def pose10_to_matrix(pose10: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(..., 10) -> homogeneous pose (..., 4, 4) and gripper width (...)."""
+    pose = torch.zeros(*pose10.shape[:-1], 4, 4, dtype=pose10.dtype, device=pose10.device)
+    pose[..., :3, :3] = rot6d_to_matrix(pose10[..., 3:9])
+    pose[..., :3, 3] = pose10[..., :3]
+    pose[..., 3, 3] = 1.0
+    return pose, pose10[..., 9]
+
+
+def matrix_to_pose10(pose: torch.Tensor, width: torch.Tensor) -> torch.Tensor:
+    """Homogeneous pose (..., 4, 4) and width (...) -> (..., 10)."""
+    return torch.cat([pose[..., :3, 3], matrix_to_rot6d(pose[..., :3, :3]), width[..., None]], dim=-1)
+
+
+def invert_pose(pose: torch.Tensor) -> torch.Tensor:
+    """Inverse of rigid transforms (..., 4, 4), without a general matrix inverse."""
+    rotation_t = pose[..., :3, :3].transpose(-1, -2)
+    inverse = torch.zeros_like(pose)
+    inverse[..., :3, :3] = rotation_t
+    inverse[..., :3, 3] = -(rotation_t @ pose[..., :3, 3:4])[..., 0]
+    inverse[..., 3, 3] = 1.0
+    return inverse
+
+
+class ActionCodec(nn.Module):
+    """Robot-frame 10-D poses <-> the normalized space the diffusion model works in.
+
+    - ``absolute``: xyz is mapped from the workspace box to [-1, 1] per axis.
+    - ``relative``: each pose becomes ``inv(reference) @ pose`` with the reference the TCP pose at the
+      last observation; the relative xyz is scaled by the same per-axis factor ``2 / (high - low)``
+      (no shift). The official code applies the relative transform to xyz already squashed to [0, 1];
+      we transform metric coordinates and scale afterwards, so the rotation acts on true geometry.
+    - rot6d is left as it is (already in [-1, 1]); width is always absolute, ``2 * w / width_max - 1``.
+
+    No clipping, as in the official code: poses outside the box map outside [-1, 1].
+
+    Args:
+        representation: "relative" (CAGE's default) or "absolute".
+        workspace_low: lower corner (x, y, z) of the workspace box in metres.
+        workspace_high: upper corner (x, y, z) of the workspace box in metres.
+        width_max: gripper width in metres that maps to +1.
+    """
+
+    def __init__(
+        self,
+        representation: Literal["relative", "absolute"] = "relative",
+        workspace_low: Sequence[float] = DEFAULT_WORKSPACE_LOW,
+        workspace_high: Sequence[float] = DEFAULT_WORKSPACE_HIGH,
+        width_max: float = DEFAULT_WIDTH_MAX,
+    ) -> None:
+        super().__init__()
+        if representation not in ("relative", "absolute"):
+            raise ValueError(f"unknown {representation=}; expected 'relative' or 'absolute'")
+        self.representation = representation
+        self.register_buffer("workspace_low", torch.zeros(3))
+        self.register_buffer("workspace_high", torch.ones(3))
+        self.register_buffer("width_max", torch.tensor(1.0))
+        self.set_bounds(workspace_low, workspace_high, width_max)
+
+    def set_bounds(self, low: Sequence[float], high: Sequence[float], width_max: float) -> None:
+        """Replace the normalization bounds (the data module's, copied in before training)."""
+        low, high, width_max = [float(v) for v in low], [float(v) for v in high], float(width_max)
+        if len(low) != 3 or len(high) != 3 or not all(h > lo for lo, h in zip(low, high, strict=True)):
+            raise ValueError(
+                f"workspace bounds must be 3-D with high > low per axis, got low={low} high={high}"
+            )
+        if not width_max > 0:
+            raise ValueError(f"width_max must be > 0, got {width_max=}")
+        self.workspace_low.copy_(torch.tensor(low))
+        self.workspace_high.copy_(torch.tensor(high))
+        self.width_max.fill_(width_max)
+
+    def bounds(self) -> dict[str, list[float] | float]:
+        """The bounds as plain numbers (for manifests and exported policies)."""
+        return {
+            "representation": self.representation,
+            "workspace_low": self.workspace_low.tolist(),
+            "workspace_high": self.workspace_high.tolist(),
+            "width_max": float(self.width_max),
+        }
+
+    def _scale(self) -> torch.Tensor:
+        return 2.0 / (self.workspace_high - self.workspace_low)
+
+    def encode(self, pose10: torch.Tensor, reference: torch.Tensor | None = None) -> torch.Tensor:
+        """Robot-frame poses -> normalized.
+
+        Args:
+            pose10: (..., T, 10) absolute poses.
+            reference: (..., 4, 4) the TCP pose at the last observation; needed for "relative".
+
+        Returns:
+            (..., T, 10) normalized poses.
+        """
+        _check_last_dim(pose10)
+        pose, width = pose10_to_matrix(pose10)
+        width = 2.0 * width / self.width_max - 1.0
+        if self.representation == "absolute":
+            xyz = (pose[..., :3, 3] - self.workspace_low) * self._scale() - 1.0
+            return torch.cat([xyz, matrix_to_rot6d(pose[..., :3, :3]), width[..., None]], dim=-1)
+        relative = invert_pose(_require(reference))[..., None, :, :] @ pose  # (..., T, 4, 4)
+        xyz = relative[..., :3, 3] * self._scale()
+        return torch.cat([xyz, matrix_to_rot6d(relative[..., :3, :3]), width[..., None]], dim=-1)
+
+    def decode(self, normalized: torch.Tensor, reference: torch.Tensor | None = None) -> torch.Tensor:
+        """Normalized -> robot-frame poses; the inverse of `encode`.
+
+        Args:
+            normalized: (..., T, 10) as produced by `encode` or sampled by a policy.
+            reference: (..., 4, 4) the TCP pose at the last observation; needed for "relative".
+
+        Returns:
+            (..., T, 10) absolute poses, with a re-orthonormalized rot6d.
+        """
+        _check_last_dim(normalized)
+        width = (normalized[..., 9] + 1.0) * self.width_max / 2.0
+        if self.representation == "absolute":
+            xyz = (normalized[..., :3] + 1.0) / self._scale() + self.workspace_low
+            rotation = rot6d_to_matrix(normalized[..., 3:9])
+            return torch.cat([xyz, matrix_to_rot6d(rotation), width[..., None]], dim=-1)
+        relative, _ = pose10_to_matrix(
+            torch.cat([normalized[..., :3] / self._scale(), normalized[..., 3:9], width[..., None]], -1)
+        )
+        pose = _require(reference)[..., None, :, :] @ relative
+        return matrix_to_pose10(pose, width)
+
+    def extra_repr(self) -> str:
+        return f"representation={self.representation!r}"
+
+
+def _check_last_dim(x: torch.Tensor) -> None:
+    if x.shape[-1] != ACTION_DIM:
+        raise ValueError(f"poses must be {ACTION_DIM}-D (xyz, rot6d, width), got shape {tuple(x.shape)}")
+
+
+def _require(reference: torch.Tensor | None) -> torch.Tensor:
+    if reference is None:
+        raise ValueError("the relative action representation needs the reference (last observed) TCP pose")
+    return reference

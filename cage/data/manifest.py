@@ -1,0 +1,218 @@
+"""The metadata side of a shard set: ``manifest.json``, shard selection and integrity checks.
+
+`cage.data.shards` writes and decodes episodes; this module knows what a shard set contains without
+reading any image: which cameras (with sizes, depth, calibration), which episodes in which shard, and
+the action / proprio statistics. Every error names the manifest or shard file and the field.
+"""
+
+from __future__ import annotations
+
+import collections
+import glob
+import json
+import os
+import tarfile
+from collections.abc import Collection
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import braceexpand
+import numpy as np
+
+FORMAT = "cage.episode-shards"
+WRITER_VERSION = 1
+MANIFEST_NAME = "manifest.json"
+DEPTH_SCALE = 1000.0  # depth units per metre: uint16 millimetres
+POSE_FILES = ("proprio.npy", "action.npy", "timestamps.npy")
+
+
+class ShardError(ValueError):
+    """A manifest, shard or record that cannot be used; the message names the file and the field."""
+
+
+class RunningStats:
+    """Per-dimension min / max / mean / std over all frames, accumulated in float64."""
+
+    def __init__(self) -> None:
+        self.count, self.sum, self.sumsq = 0, 0.0, 0.0
+        self.min, self.max = np.inf, -np.inf
+
+    def update(self, x: np.ndarray) -> None:
+        x = x.astype(np.float64)
+        self.count += len(x)
+        self.sum = self.sum + x.sum(0)
+        self.sumsq = self.sumsq + (x * x).sum(0)
+        self.min, self.max = np.minimum(self.min, x.min(0)), np.maximum(self.max, x.max(0))
+
+    def to_dict(self) -> dict[str, list[float]]:
+        mean = self.sum / self.count
+        std = np.sqrt(np.maximum(self.sumsq / self.count - mean * mean, 0.0))
+        return {
+            "min": self.min.tolist(),
+            "max": self.max.tolist(),
+            "mean": mean.tolist(),
+            "std": std.tolist(),
+        }
+
+
+_MANIFEST_FIELDS = ("format", "writer_version", "fps", "depth_scale", "cameras", "num_episodes", "num_frames")
+_NESTED_FIELDS = {
+    "cameras": ("height", "width", "depth", "depth_size", "intrinsics", "extrinsics"),
+    "shards": ("file", "num_episodes"),
+    "episodes": ("index", "key", "shard", "num_frames"),
+}
+
+
+def load_manifest(path: str | os.PathLike) -> dict[str, Any]:
+    """Read and check a ``manifest.json``; a missing or inconsistent field raises `ShardError`."""
+    path = Path(path)
+    if not path.is_file():
+        raise ShardError(f"{path}: no manifest here (a shard set is written with its manifest.json last)")
+    try:
+        manifest = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ShardError(f"{path}: unreadable manifest ({exc})") from exc
+
+    def missing(field: str) -> ShardError:
+        return ShardError(f"{path}: manifest is missing field '{field}'")
+
+    for field in (*_MANIFEST_FIELDS, *_NESTED_FIELDS, "stats"):
+        if field not in manifest:
+            raise missing(field)
+    if manifest["format"] != FORMAT or manifest["writer_version"] > WRITER_VERSION:
+        raise ShardError(
+            f"{path}: format {manifest['format']!r} v{manifest['writer_version']} is not {FORMAT!r} "
+            f"v<={WRITER_VERSION}"
+        )
+    for group, fields in _NESTED_FIELDS.items():
+        items = manifest[group].items() if isinstance(manifest[group], dict) else enumerate(manifest[group])
+        for name, item in items:
+            for field in fields:
+                if field not in item:
+                    raise missing(f"{group}.{name}.{field}")
+    for name in ("action", "proprio"):
+        for field in ("min", "max", "mean", "std"):
+            if field not in manifest["stats"].get(name, {}):
+                raise missing(f"stats.{name}.{field}")
+            if len(manifest["stats"][name][field]) != 10:
+                raise ShardError(f"{path}: field 'stats.{name}.{field}' must have 10 values")
+    counts = (len(manifest["episodes"]), sum(e["num_frames"] for e in manifest["episodes"]))
+    if counts != (manifest["num_episodes"], manifest["num_frames"]):
+        raise ShardError(
+            f"{path}: 'num_episodes'/'num_frames' ({manifest['num_episodes']}, {manifest['num_frames']}) "
+            f"contradict the 'episodes' list {counts}"
+        )
+    return manifest
+
+
+@dataclass(frozen=True)
+class ShardSet:
+    """Some or all shards of one shard set, with the set's manifest.
+
+    Attributes:
+        manifest_path: the ``manifest.json`` beside the shards.
+        manifest: its checked content.
+        shards: the selected shard files, in order.
+    """
+
+    manifest_path: Path
+    manifest: dict[str, Any]
+    shards: tuple[Path, ...]
+
+    @property
+    def episodes(self) -> list[dict[str, Any]]:
+        """Manifest entries of the episodes held by the selected shards, by index."""
+        names = {shard.name for shard in self.shards}
+        return sorted((e for e in self.manifest["episodes"] if e["shard"] in names), key=lambda e: e["index"])
+
+
+def resolve_shards(shards: str | os.PathLike) -> ShardSet:
+    """Resolve a ``data.shards`` value: a folder (or its manifest.json), a glob, a brace pattern or one tar.
+
+    Examples: ``data/pick``, ``data/pick/shard-*.tar``, ``data/pick/shard-{000000..000003}.tar``. The
+    manifest is always the one in the shards' folder.
+    """
+    text = os.fspath(shards)
+    path = Path(text).expanduser()
+    if path.name == MANIFEST_NAME:
+        path = path.parent
+    if path.is_dir():
+        manifest_path = path / MANIFEST_NAME
+        manifest = load_manifest(manifest_path)
+        files = [path / s["file"] for s in manifest["shards"]]
+    else:
+        if "{" in text:
+            files = [Path(p).expanduser() for p in braceexpand.braceexpand(text)]
+        elif glob.has_magic(text):
+            files = sorted(Path(p) for p in glob.glob(os.path.expanduser(text)))
+            if not files:
+                raise ShardError(f"{text}: no shard file matches")
+        else:
+            files = [path]
+        folders = sorted({str(f.parent) for f in files})
+        if len(folders) != 1:
+            raise ShardError(f"{text}: shards from several folders {folders}; one shard set per folder")
+        manifest_path = files[0].parent / MANIFEST_NAME
+        manifest = load_manifest(manifest_path)
+        listed = {s["file"] for s in manifest["shards"]}
+        for file in files:
+            if file.name not in listed:
+                raise ShardError(f"{file}: not a shard of {manifest_path} (it lists {sorted(listed)})")
+    for file in files:
+        if not file.is_file():
+            raise ShardError(f"{file}: shard file not found (listed in {manifest_path})")
+    return ShardSet(manifest_path, manifest, tuple(files))
+
+
+def check_cameras(shard_set: ShardSet, cameras: Collection[str], depth_cameras: Collection[str] = ()) -> None:
+    """Raise `ShardError` naming the manifest and the camera if the data lacks a camera or its depth."""
+    layout = shard_set.manifest["cameras"]
+    for camera in cameras:
+        if camera not in layout:
+            raise ShardError(
+                f"{shard_set.manifest_path}: no camera {camera!r} in the data (has {list(layout)})"
+            )
+    for camera in depth_cameras:
+        if camera not in layout or not (layout[camera]["depth"] and layout[camera]["intrinsics"]):
+            raise ShardError(
+                f"{shard_set.manifest_path}: camera {camera!r} has no depth with intrinsics in the data "
+                f"(cameras with depth: {[c for c in layout if layout[c]['depth']]})"
+            )
+
+
+def verify_shards(shard_set: ShardSet, cameras: Collection[str], depth_cameras: Collection[str] = ()) -> None:
+    """Cheap integrity check before training: read only the tar headers and compare them to the manifest.
+
+    Catches a truncated or corrupt tar, a missing episode, and an episode missing frames of a camera
+    (or depth) that the spec asks for, without decoding any image.
+    """
+    for shard in shard_set.shards:
+        try:
+            with tarfile.open(shard, "r:") as tar:
+                members = _count_members(tar.getnames())
+        except (tarfile.TarError, OSError, EOFError) as exc:
+            raise ShardError(f"{shard}: corrupt or truncated tar ({exc})") from exc
+        for entry in (e for e in shard_set.episodes if e["shard"] == shard.name):
+            key, num_frames = entry["key"], entry["num_frames"]
+            for file in (*POSE_FILES, *(f"intrinsics.{c}.npy" for c in depth_cameras)):
+                if not members[(key, file)]:
+                    raise ShardError(f"{shard}: episode {key} has no '{file}' (truncated or incomplete?)")
+            wanted = [f"rgb.{c}" for c in cameras] + [f"depth.{c}" for c in depth_cameras]
+            for stream in wanted:
+                if members[(key, stream)] != num_frames:
+                    raise ShardError(
+                        f"{shard}: episode {key} has {members[(key, stream)]} '{stream}' frames; the spec "
+                        f"needs them and {shard_set.manifest_path} says {num_frames}"
+                    )
+
+
+def _count_members(names: list[str]) -> collections.Counter[tuple[str, str]]:
+    """(episode key, file) -> count, with per-frame images counted per stream ("rgb.<camera>")."""
+    counts: collections.Counter[tuple[str, str]] = collections.Counter()
+    for name in names:
+        key, _, file = name.partition(".")
+        if file.startswith(("rgb.", "depth.")):
+            file = file.rsplit(".", 2)[0]  # "rgb.fixed.000012.jpg" -> "rgb.fixed"
+        counts[(key, file)] += 1
+    return counts

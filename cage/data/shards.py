@@ -1,0 +1,375 @@
+"""Episode shards: WebDataset tar files plus a ``manifest.json`` beside them.
+
+Layout of a shard set (one tar sample per episode, keyed ``ep000123``)::
+
+    out_dir/
+      manifest.json          cameras, fps, episodes, statistics (see `write_shards`)
+      shard-000000.tar       ep000000.rgb.<camera>.000000.jpg ... one JPEG per camera and frame
+                             ep000000.depth.<camera>.000000.png ... 16-bit PNG, millimetres (optional)
+                             ep000000.{proprio,action,timestamps}.npy
+                             ep000000.{intrinsics,extrinsics}.<camera>.npy (optional)
+                             ep000000.metadata.json
+
+Writing is atomic at the level of the set: everything is written into a staging folder and renamed
+into place, the manifest last, so a folder with a manifest always holds a complete set. Reading goes
+through webdataset's tar iterators; every failure names the file (and the episode key) it came from.
+The manifest side (loading, shard selection, header checks) lives in `cage.data.manifest` and is
+re-exported here.
+"""
+
+from __future__ import annotations
+
+import collections
+import io
+import json
+import os
+import shutil
+import tarfile
+import tempfile
+from collections.abc import Collection, Iterable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from PIL import Image
+from tqdm.auto import tqdm
+from webdataset import tariterators
+from webdataset.writer import TarWriter
+
+from cage.data.episode import Episode
+from cage.data.manifest import (
+    DEPTH_SCALE,
+    FORMAT,
+    MANIFEST_NAME,
+    POSE_FILES,
+    WRITER_VERSION,
+    RunningStats,
+    ShardError,
+    ShardSet,
+    check_cameras,
+    load_manifest,
+    resolve_shards,
+    verify_shards,
+)
+
+__all__ = [
+    "DECODE_COUNTER",
+    "SHARD_NAME",
+    "ShardError",
+    "ShardSet",
+    "decode_record",
+    "iter_episodes",
+    "iter_records",
+    "load_manifest",
+    "resolve_shards",
+    "verify_shards",
+    "write_shards",
+]
+
+SHARD_NAME = "shard-{:06d}.tar"
+
+# Episodes and frames decoded in this process (one count per decoded record). Tests read it to check
+# that a pass decodes each episode once; with DataLoader workers each worker process has its own.
+DECODE_COUNTER: collections.Counter[str] = collections.Counter()
+
+
+# ----------------------------------------------------------------------------------------------- writing
+
+
+def write_shards(
+    episodes: Iterable[Episode],
+    out_dir: str | os.PathLike,
+    episodes_per_shard: int = 10,
+    fps: float = 10.0,
+    jpeg_quality: int = 95,
+    progress: bool = True,
+    overwrite: bool = False,
+) -> Path:
+    """Write episodes as a WebDataset shard set with its manifest.
+
+    Every episode is validated and must have the same cameras, image sizes and depth/calibration
+    layout as the first. The manifest holds: ``format``, ``writer_version``, ``fps``, ``jpeg_quality``,
+    ``depth_scale``, ``cameras`` (camera -> height, width, depth, depth_size, intrinsics, extrinsics),
+    ``num_episodes``, ``num_frames``, ``shards`` (file, num_episodes, num_frames), ``episodes`` (index,
+    key, shard, num_frames) and ``stats`` (action / proprio -> min, max, mean, std per dimension).
+
+    Args:
+        episodes: the episodes, in order (their position becomes the episode index).
+        out_dir: folder of the shard set (created if needed).
+        episodes_per_shard: episodes per tar file.
+        fps: nominal frame rate of the recordings.
+        jpeg_quality: JPEG quality of the RGB frames.
+        progress: show a progress bar.
+        overwrite: replace an existing shard set in ``out_dir`` (only once the new one is complete).
+
+    Returns:
+        Path of the written ``manifest.json``.
+    """
+    if episodes_per_shard < 1:
+        raise ValueError(f"episodes_per_shard must be >= 1, got {episodes_per_shard=}")
+    out = Path(out_dir)
+    existing = _existing_set(out)
+    if existing and not overwrite:
+        raise FileExistsError(
+            f"{out} already holds a shard set ({existing[0].name}, ...); pass overwrite=True"
+        )
+    created = not out.exists()
+    out.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=".staging-", dir=out))
+    try:
+        manifest = _write_staged(episodes, staging, episodes_per_shard, fps, jpeg_quality, progress)
+        for old in existing:
+            old.unlink()  # the manifest first: a set without one is visibly incomplete, never mixed
+        for shard in manifest["shards"]:
+            os.replace(staging / shard["file"], out / shard["file"])
+        os.replace(staging / MANIFEST_NAME, out / MANIFEST_NAME)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+        if created and not any(out.iterdir()):
+            out.rmdir()
+    return out / MANIFEST_NAME
+
+
+def _existing_set(out: Path) -> list[Path]:
+    if not out.is_dir():
+        return []
+    return sorted(out.glob(MANIFEST_NAME)) + sorted(out.glob("*.tar"))
+
+
+def _write_staged(episodes, staging: Path, per_shard: int, fps: float, quality: int, progress: bool) -> dict:
+    total = len(episodes) if isinstance(episodes, Collection) else None
+    layout: dict | None = None
+    entries: list[dict] = []
+    stats = {"action": RunningStats(), "proprio": RunningStats()}
+    writer: TarWriter | None = None
+    try:
+        for index, episode in enumerate(
+            tqdm(episodes, total=total, disable=not progress, desc="writing shards", unit="episode")
+        ):
+            try:
+                episode.validate()
+            except ValueError as exc:
+                raise ValueError(f"episode {index}: {exc}") from exc
+            cameras = _camera_layout(episode)
+            if layout is None:
+                layout = cameras
+            elif cameras != layout:
+                raise ValueError(
+                    f"episode {index}: cameras {cameras} differ from episode 0's {layout}; every episode of "
+                    "a shard set needs the same cameras, image sizes, depth and calibration"
+                )
+            key, shard = f"ep{index:06d}", SHARD_NAME.format(index // per_shard)
+            if index % per_shard == 0:
+                if writer is not None:
+                    writer.close()
+                writer = TarWriter(str(staging / shard), encoder=False)
+            writer.write({"__key__": key, **_encode_episode(episode, quality)})
+            entries.append({"index": index, "key": key, "shard": shard, "num_frames": episode.num_frames})
+            stats["action"].update(episode.action)
+            stats["proprio"].update(episode.proprio)
+    finally:
+        if writer is not None:
+            writer.close()
+    if layout is None:
+        raise ValueError("write_shards: no episodes to write")
+    shards: dict[str, dict] = {}
+    for entry in entries:
+        shard = shards.setdefault(
+            entry["shard"], {"file": entry["shard"], "num_episodes": 0, "num_frames": 0}
+        )
+        shard["num_episodes"] += 1
+        shard["num_frames"] += entry["num_frames"]
+    manifest = {
+        "format": FORMAT,
+        "writer_version": WRITER_VERSION,
+        "fps": float(fps),
+        "jpeg_quality": int(quality),
+        "depth_scale": DEPTH_SCALE,
+        "cameras": layout,
+        "num_episodes": len(entries),
+        "num_frames": sum(e["num_frames"] for e in entries),
+        "shards": list(shards.values()),
+        "episodes": entries,
+        "stats": {name: s.to_dict() for name, s in stats.items()},
+    }
+    (staging / MANIFEST_NAME).write_text(json.dumps(manifest, indent=2))
+    return manifest
+
+
+def _camera_layout(episode: Episode) -> dict[str, dict[str, Any]]:
+    layout = {}
+    for camera, frames in episode.frames.items():
+        depth = episode.depth.get(camera)
+        layout[camera] = {
+            "height": int(frames.shape[1]),
+            "width": int(frames.shape[2]),
+            "depth": depth is not None,
+            "depth_size": None if depth is None else [int(depth.shape[1]), int(depth.shape[2])],
+            "intrinsics": camera in episode.intrinsics,
+            "extrinsics": camera in episode.extrinsics,
+        }
+    return layout
+
+
+def _encode_episode(episode: Episode, quality: int) -> dict[str, bytes]:
+    files: dict[str, bytes] = {}
+    for camera, frames in episode.frames.items():
+        for t, frame in enumerate(frames):
+            files[f"rgb.{camera}.{t:06d}.jpg"] = _image_bytes(Image.fromarray(frame), "JPEG", quality=quality)
+    for camera, depth in episode.depth.items():
+        for t, frame in enumerate(depth):
+            files[f"depth.{camera}.{t:06d}.png"] = _image_bytes(Image.fromarray(frame), "PNG")
+    for name, array in (
+        ("proprio", episode.proprio),
+        ("action", episode.action),
+        ("timestamps", episode.timestamps),
+    ):
+        files[f"{name}.npy"] = _npy_bytes(array)
+    for camera, matrix in episode.intrinsics.items():
+        files[f"intrinsics.{camera}.npy"] = _npy_bytes(matrix)
+    for camera, matrix in episode.extrinsics.items():
+        files[f"extrinsics.{camera}.npy"] = _npy_bytes(matrix)
+    files["metadata.json"] = json.dumps(episode.metadata).encode()
+    return files
+
+
+def _image_bytes(image: Image.Image, fmt: str, **options: Any) -> bytes:
+    buffer = io.BytesIO()
+    image.save(buffer, fmt, **options)
+    return buffer.getvalue()
+
+
+def _npy_bytes(array: np.ndarray) -> bytes:
+    buffer = io.BytesIO()
+    np.save(buffer, array, allow_pickle=False)
+    return buffer.getvalue()
+
+
+# ----------------------------------------------------------------------------------------------- reading
+
+
+def iter_records(shards: Iterable[Path], keys: Collection[str] | None = None) -> Iterator[dict[str, Any]]:
+    """Raw tar samples (``__key__``, ``__url__``, file suffix -> bytes), skipping keys not in ``keys``.
+
+    Files of skipped episodes are passed over without being extracted.
+    """
+    select = None if keys is None else (lambda name: name.partition(".")[0] in keys)
+    for shard in shards:
+        streams = tariterators.url_opener([{"url": str(shard)}])
+        files = tariterators.tar_file_expander(streams, select_files=select)
+        try:
+            # lcase=False: camera names are case-sensitive parts of the file names.
+            yield from tariterators.group_by_keys(files, lcase=False)
+        except (tarfile.TarError, OSError, EOFError, ValueError) as exc:
+            reason = exc.args[0] if exc.args else repr(exc)
+            raise ShardError(f"{shard}: corrupt or truncated shard ({reason})") from exc
+
+
+def iter_episodes(
+    shard_set: ShardSet,
+    keys: Collection[str] | None = None,
+    cameras: Collection[str] | None = None,
+    depth_cameras: Collection[str] | None = None,
+) -> Iterator[tuple[dict[str, Any], Episode]]:
+    """Decode episodes of a shard set, reading only the shards that hold them.
+
+    Args:
+        shard_set: the shards to read.
+        keys: episode keys to decode (default: all of ``shard_set.episodes``); others are skipped.
+        cameras: cameras whose frames to decode (default: all in the manifest).
+        depth_cameras: cameras whose depth to decode (default: all that have depth).
+
+    Yields:
+        (manifest entry, Episode), shard by shard in file order.
+    """
+    entries = {e["key"]: e for e in shard_set.episodes}
+    wanted = set(entries) if keys is None else set(keys)
+    unknown = wanted - set(entries)
+    if unknown:
+        raise ShardError(
+            f"{shard_set.manifest_path}: episodes {sorted(unknown)} are not in the selected shards"
+        )
+    for shard in shard_set.shards:
+        expected = {key for key in wanted if entries[key]["shard"] == shard.name}
+        if not expected:
+            continue
+        for record in iter_records([shard], frozenset(expected)):
+            expected.discard(record["__key__"])
+            entry = entries[record["__key__"]]
+            yield entry, decode_record(record, shard_set, entry, cameras, depth_cameras)
+        if expected:
+            raise ShardError(
+                f"{shard}: episodes {sorted(expected)} not found (truncated or incomplete shard?)"
+            )
+
+
+def decode_record(
+    record: dict[str, Any],
+    shard_set: ShardSet,
+    entry: dict[str, Any],
+    cameras: Collection[str] | None = None,
+    depth_cameras: Collection[str] | None = None,
+) -> Episode:
+    """Decode one raw record into a validated Episode, checking it against the manifest."""
+    where = f"{record.get('__url__')} [{record.get('__key__')}]"
+    layout = shard_set.manifest["cameras"]
+    cameras = list(layout) if cameras is None else list(cameras)
+    depth_cameras = (
+        [c for c in layout if layout[c]["depth"]] if depth_cameras is None else list(depth_cameras)
+    )
+    check_cameras(shard_set, cameras, depth_cameras)
+    proprio, action, timestamps = (_load_npy(record, name, where) for name in POSE_FILES)
+    if len(timestamps) != entry["num_frames"]:
+        raise ShardError(
+            f"{where}: {len(timestamps)} frames, {shard_set.manifest_path} says {entry['num_frames']}"
+        )
+
+    def images(kind: str, camera: str, size: list[int], ext: str) -> np.ndarray:
+        frames = []
+        for t in range(len(timestamps)):
+            name = f"{kind}.{camera}.{t:06d}.{ext}"
+            if name not in record:
+                raise ShardError(f"{where}: missing '{name}' (camera {camera!r} {kind} frame {t})")
+            try:
+                image = Image.open(io.BytesIO(record[name]))
+                array = np.asarray(image.convert("RGB") if kind == "rgb" else image)
+            except OSError as exc:
+                raise ShardError(f"{where}: cannot decode '{name}' ({exc})") from exc
+            if list(array.shape[:2]) != list(size):
+                raise ShardError(
+                    f"{where}: '{name}' is {array.shape[0]}x{array.shape[1]} (HxW) but "
+                    f"{shard_set.manifest_path} says {size[0]}x{size[1]} for camera {camera!r}"
+                )
+            frames.append(array)
+        return np.stack(frames)
+
+    episode = Episode(
+        frames={c: images("rgb", c, [layout[c]["height"], layout[c]["width"]], "jpg") for c in cameras},
+        depth={c: images("depth", c, layout[c]["depth_size"], "png") for c in depth_cameras},
+        proprio=proprio,
+        action=action,
+        timestamps=timestamps,
+        intrinsics=_calibration(record, "intrinsics", cameras, where),
+        extrinsics=_calibration(record, "extrinsics", cameras, where),
+        metadata=json.loads(record.get("metadata.json", b"{}")),
+    )
+    try:
+        episode.validate()
+    except ValueError as exc:
+        raise ShardError(f"{where}: {exc}") from exc
+    DECODE_COUNTER["episodes"] += 1
+    DECODE_COUNTER["frames"] += episode.num_frames * len(cameras)
+    return episode
+
+
+def _load_npy(record: dict[str, Any], name: str, where: str) -> np.ndarray:
+    if name not in record:
+        raise ShardError(f"{where}: missing '{name}'")
+    try:
+        return np.load(io.BytesIO(record[name]), allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        raise ShardError(f"{where}: cannot read '{name}' ({exc})") from exc
+
+
+def _calibration(record: dict[str, Any], kind: str, cameras: list[str], where: str) -> dict[str, np.ndarray]:
+    return {c: _load_npy(record, f"{kind}.{c}.npy", where) for c in cameras if f"{kind}.{c}.npy" in record}

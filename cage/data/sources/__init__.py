@@ -1,0 +1,1 @@
+"""Converters from recordings (simulation, RH20T folders, synthetic scenes, ...) into `Episode` objects."""

@@ -1,0 +1,42 @@
+"""What a policy consumes. Each policy declares one; the data module serves exactly that."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+
+@dataclass(frozen=True)
+class DataSpec:
+    """The observation and action layout a policy trains on.
+
+    Args:
+        cameras: camera names, in the order the policy encodes them.
+        obs_horizon: T_o, observation frames per sample (the last one is "now").
+        action_horizon: T_a, future action steps per sample, starting at "now".
+        image_size: side of the square crop fed to the encoder.
+        resize_size: frames are centre-cropped to a square and resized to this side before cropping
+            ``image_size`` (CAGE: 256 -> 224, i.e. 224 / 0.875).
+        action_representation: "relative" to the TCP pose at the last observation, or "absolute".
+        depth_cameras: cameras whose depth (with intrinsics / extrinsics) the policy needs.
+        proprio: whether the policy reads proprioception.
+    """
+
+    cameras: tuple[str, ...]
+    obs_horizon: int
+    action_horizon: int
+    image_size: int = 224
+    resize_size: int = 256
+    action_representation: Literal["relative", "absolute"] = "relative"
+    depth_cameras: tuple[str, ...] = ()
+    proprio: bool = True
+
+    def __post_init__(self) -> None:
+        if not self.cameras:
+            raise ValueError(f"DataSpec needs at least one camera, got {self.cameras=}")
+        if self.obs_horizon < 1 or self.action_horizon < 1:
+            raise ValueError(f"horizons must be >= 1, got {self.obs_horizon=} {self.action_horizon=}")
+        if self.resize_size < self.image_size:
+            raise ValueError(f"resize_size must be >= image_size, got {self.resize_size=} {self.image_size=}")
+        if self.action_representation not in ("relative", "absolute"):
+            raise ValueError(f"unknown {self.action_representation=}; expected 'relative' or 'absolute'")

@@ -1,0 +1,237 @@
+"""Episode -> training windows, and the plan that spreads windows over ranks and DataLoader workers.
+
+A window is one training sample, anchored at frame t ("now"): observation frames t-T_o+1..t (clipped
+at 0, i.e. the first frame repeats) and actions t..t+T_a-1 (clipped at T-1: the last action repeats and
+``ACTION_IS_PAD`` marks the repeats), as in the official CAGE and RISE code. There is one window per
+frame. Windows are cut from an episode decoded once (`DecodedEpisode`), never re-decoded per window.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass
+from typing import Any, TypeVar
+
+import numpy as np
+import torch
+
+from cage.constants import (
+    ACTION,
+    ACTION_IS_PAD,
+    DEPTH,
+    EPISODE_INDEX,
+    EXTRINSICS,
+    FRAME_INDEX,
+    IMAGES,
+    INTRINSICS,
+    PROPRIO,
+    REFERENCE_POSE,
+)
+from cage.data.actions import ActionCodec, pose10_to_matrix
+from cage.data.augment import preprocess_frames
+from cage.data.episode import Episode
+from cage.data.spec import DataSpec
+
+WindowRef = tuple[int, int]  # (episode index, frame index t)
+T = TypeVar("T")
+
+
+def window_indices(
+    num_frames: int, t: int, obs_horizon: int, action_horizon: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Frame indices of the window anchored at ``t``.
+
+    Returns:
+        obs: int64 (T_o,) t-T_o+1..t clipped at 0.
+        action: int64 (T_a,) t..t+T_a-1 clipped at T-1.
+        is_pad: bool (T_a,) True where the action index was clipped.
+    """
+    if not 0 <= t < num_frames:
+        raise IndexError(f"frame {t} outside an episode of {num_frames} frames")
+    obs = np.clip(np.arange(t - obs_horizon + 1, t + 1), 0, None)
+    wanted = np.arange(t, t + action_horizon)
+    return obs, np.minimum(wanted, num_frames - 1), wanted > num_frames - 1
+
+
+@dataclass
+class DecodedEpisode:
+    """One episode in the form windows are cut from, decoded once per pass.
+
+    Attributes:
+        index: episode index in the shard set.
+        images: camera -> uint8 (T, 3, R, R), centre-cropped and resized to ``spec.resize_size``.
+        proprio: float32 (T, 10), robot frame, not normalized.
+        action: float32 (T, 10), robot frame, not normalized.
+        depth: camera -> uint16 (T, H, W) at full resolution, in units of 1 / depth_scale metres.
+        depth_scale: depth units per metre.
+        intrinsics: camera -> float32 (3, 3).
+        extrinsics: camera -> float32 (4, 4) camera-to-base.
+    """
+
+    index: int
+    images: dict[str, torch.Tensor]
+    proprio: torch.Tensor
+    action: torch.Tensor
+    depth: dict[str, np.ndarray]
+    depth_scale: float
+    intrinsics: dict[str, torch.Tensor]
+    extrinsics: dict[str, torch.Tensor]
+
+    @classmethod
+    def from_episode(cls, index: int, episode: Episode, spec: DataSpec, depth_scale: float) -> DecodedEpisode:
+        """Keep what ``spec`` asks for; frames are preprocessed here, once per episode."""
+
+        def matrices(source: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+            return {
+                c: torch.tensor(source[c], dtype=torch.float32) for c in spec.depth_cameras if c in source
+            }
+
+        return cls(
+            index=index,
+            images={c: preprocess_frames(episode.frames[c], spec.resize_size) for c in spec.cameras},
+            proprio=torch.from_numpy(episode.proprio.copy()),
+            action=torch.from_numpy(episode.action.copy()),
+            depth={c: episode.depth[c] for c in spec.depth_cameras},
+            depth_scale=depth_scale,
+            intrinsics=matrices(episode.intrinsics),
+            extrinsics=matrices(episode.extrinsics),
+        )
+
+    @property
+    def num_frames(self) -> int:
+        return len(self.proprio)
+
+    def window(self, t: int, spec: DataSpec) -> dict[str, Any]:
+        """The unbatched, un-normalized sample anchored at frame ``t``.
+
+        Returns:
+            ``IMAGES``: camera -> uint8 (T_o, 3, R, R) (cropped to S by augmentation or centre crop);
+            ``PROPRIO`` (T_o, 10) and ``ACTION`` (T_a, 10) in the robot frame; ``ACTION_IS_PAD`` (T_a,);
+            ``EPISODE_INDEX``, ``FRAME_INDEX``; with depth cameras also ``DEPTH`` camera -> float32
+            (T_o, H, W) metres, ``INTRINSICS`` (3, 3) and, when known, ``EXTRINSICS`` (4, 4).
+        """
+        obs, act, is_pad = window_indices(self.num_frames, t, spec.obs_horizon, spec.action_horizon)
+        obs_t, act_t = torch.from_numpy(obs), torch.from_numpy(act)
+        sample: dict[str, Any] = {
+            IMAGES: {camera: frames[obs_t] for camera, frames in self.images.items()},
+            PROPRIO: self.proprio[obs_t],
+            ACTION: self.action[act_t],
+            ACTION_IS_PAD: torch.from_numpy(is_pad),
+            EPISODE_INDEX: self.index,
+            FRAME_INDEX: t,
+        }
+        if self.depth:
+            sample[DEPTH] = {
+                c: torch.from_numpy(d[obs].astype(np.float32) / self.depth_scale)
+                for c, d in self.depth.items()
+            }
+            sample[INTRINSICS] = self.intrinsics
+            if self.extrinsics:  # only fixed cameras have a constant camera-to-base transform
+                sample[EXTRINSICS] = self.extrinsics
+        return sample
+
+
+def collate_windows(samples: Sequence[dict[str, Any]], codec: ActionCodec) -> dict[str, Any]:
+    """Stack samples into a batch and normalize proprio and actions (the batch contract of cage.constants).
+
+    The reference pose of each sample is its proprio pose at the last observation step; in the relative
+    representation proprio and actions are both expressed relative to it, as in the official code.
+
+    Args:
+        samples: windows whose ``IMAGES`` are already cropped to S.
+        codec: the normalization.
+
+    Returns:
+        ``IMAGES`` camera -> uint8 (B, T_o, 3, S, S), ``PROPRIO`` (B, T_o, 10), ``ACTION`` (B, T_a, 10),
+        ``ACTION_IS_PAD`` (B, T_a), ``REFERENCE_POSE`` (B, 4, 4), ``EPISODE_INDEX`` / ``FRAME_INDEX`` (B,)
+        and, for depth cameras, ``DEPTH`` (B, T_o, H, W), ``INTRINSICS`` (B, 3, 3), ``EXTRINSICS`` (B, 4, 4).
+    """
+    first = samples[0]
+    proprio = torch.stack([s[PROPRIO] for s in samples])  # (B, T_o, 10)
+    action = torch.stack([s[ACTION] for s in samples])  # (B, T_a, 10)
+    reference, _ = pose10_to_matrix(proprio[:, -1])  # (B, 4, 4)
+    batch: dict[str, Any] = {
+        IMAGES: {c: torch.stack([s[IMAGES][c] for s in samples]) for c in first[IMAGES]},
+        PROPRIO: codec.encode(proprio, reference),
+        ACTION: codec.encode(action, reference),
+        ACTION_IS_PAD: torch.stack([s[ACTION_IS_PAD] for s in samples]),
+        REFERENCE_POSE: reference,
+        EPISODE_INDEX: torch.tensor([s[EPISODE_INDEX] for s in samples], dtype=torch.int64),
+        FRAME_INDEX: torch.tensor([s[FRAME_INDEX] for s in samples], dtype=torch.int64),
+    }
+    for key in (DEPTH, INTRINSICS, EXTRINSICS):
+        if key in first:
+            batch[key] = {c: torch.stack([s[key][c] for s in samples]) for c in first[key]}
+    return batch
+
+
+# ------------------------------------------------------------------------------------------------ planning
+
+
+def epoch_order(episodes: Sequence[int], seed: int, epoch: int, shuffle: bool) -> list[int]:
+    """The episodes of one epoch: a permutation seeded by (seed, epoch), identical on every rank."""
+    if not shuffle:
+        return sorted(episodes)
+    return [int(i) for i in np.random.default_rng([seed, epoch]).permutation(sorted(episodes))]
+
+
+def plan_rank(
+    lengths: Sequence[tuple[int, int]], rank: int, world_size: int, batch_size: int
+) -> list[WindowRef]:
+    """The windows one rank serves in an epoch.
+
+    The windows of all episodes, in the given episode order (episode-major), form one global list; it is
+    cut into ``world_size`` contiguous chunks of near-equal size, and each chunk is padded by repeating
+    its own last windows to ``ceil(N / (world_size * batch_size)) * batch_size``, so that every rank
+    yields the same number of full batches (DDP would hang otherwise).
+
+    Args:
+        lengths: (episode index, number of frames) in epoch order.
+        rank: this rank.
+        world_size: number of ranks.
+        batch_size: per-rank batch size.
+
+    Returns:
+        (episode index, frame index) pairs, a multiple of ``batch_size`` long.
+    """
+    if not 0 <= rank < world_size:
+        raise ValueError(f"rank {rank} outside world_size {world_size}")
+    windows = [(episode, t) for episode, num_frames in lengths for t in range(num_frames)]
+    if not windows:
+        raise ValueError("no windows to plan: the episode list is empty")
+    per_rank = math.ceil(len(windows) / (world_size * batch_size)) * batch_size
+    chunk = windows[rank * len(windows) // world_size : (rank + 1) * len(windows) // world_size]
+    # Fewer windows than ranks leaves a chunk empty: it repeats the last window of the whole list.
+    chunk = chunk or windows[-1:]
+    # The padding repeats the chunk's tail, whose episode the rank decodes last anyway: no extra decode.
+    pad = per_rank - len(chunk)
+    repeats = chunk * math.ceil(pad / len(chunk))  # at least `pad` windows, ending with the chunk's last
+    return chunk + repeats[len(repeats) - pad :]
+
+
+def split_for_worker(
+    windows: Sequence[WindowRef], batch_size: int, worker: int, num_workers: int
+) -> list[WindowRef]:
+    """A worker's contiguous share of its rank's windows, a whole number of batches long."""
+    num_batches = len(windows) // batch_size
+    first, last = worker * num_batches // num_workers, (worker + 1) * num_batches // num_workers
+    return list(windows[first * batch_size : last * batch_size])
+
+
+def shuffle_buffer(items: Iterable[T], size: int, rng: random.Random) -> Iterator[T]:
+    """Streaming shuffle: keep up to ``size`` items and emit a random one as each new item arrives."""
+    if size <= 1:
+        yield from items
+        return
+    buffer: list[T] = []
+    for item in items:
+        if len(buffer) < size:
+            buffer.append(item)
+            continue
+        i = rng.randrange(size)
+        yield buffer[i]
+        buffer[i] = item
+    rng.shuffle(buffer)
+    yield from buffer

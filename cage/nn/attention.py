@@ -1,0 +1,164 @@
+"""Pre-LN transformer block shared by the causal observation perceiver and the Attn-UNet.
+
+The block follows the one of the official CAGE code (`model/diffusion/blocks.py: TransformerBlock`),
+which is built from diffusers' `Attention` and `FeedForward` at their defaults: q, k, v projections
+without bias, an output projection with bias, a GEGLU feed-forward with hidden size 4 * dim, and every
+sub-layer as ``x + f(LayerNorm(x))``. The parameter layout is the same, so the counts match exactly
+(4,201,472 for one perceiver block at dim 512).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from einops import rearrange
+from torch import nn
+
+
+def _check_dropout(dropout: float) -> None:
+    if not 0.0 <= dropout < 1.0:
+        raise ValueError(f"dropout must be in [0, 1), got {dropout=}")
+
+
+class MultiHeadAttention(nn.Module):
+    """Multi-head attention through `torch.nn.functional.scaled_dot_product_attention`.
+
+    Args:
+        dim: Width of the query tokens (and of the output).
+        num_heads: Number of heads; each head has ``dim // num_heads`` channels.
+        context_dim: Width of the key/value tokens for cross-attention; ``None`` means self-attention.
+        dropout: Dropout on the attention weights (training only) and on the output projection.
+    """
+
+    def __init__(self, dim: int, num_heads: int = 8, context_dim: int | None = None, dropout: float = 0.0):
+        super().__init__()
+        if dim <= 0 or num_heads <= 0 or dim % num_heads != 0:
+            raise ValueError(f"dim must be a positive multiple of num_heads, got {dim=}, {num_heads=}")
+        if context_dim is not None and context_dim <= 0:
+            raise ValueError(f"context_dim must be positive, got {context_dim=}")
+        _check_dropout(dropout)
+        self.num_heads = num_heads
+        self.dropout = dropout
+        context_dim = dim if context_dim is None else context_dim
+        self.to_q = nn.Linear(dim, dim, bias=False)
+        self.to_k = nn.Linear(context_dim, dim, bias=False)
+        self.to_v = nn.Linear(context_dim, dim, bias=False)
+        self.to_out = nn.Linear(dim, dim)
+        self.out_dropout = nn.Dropout(dropout)
+
+    def forward(
+        self, x: torch.Tensor, context: torch.Tensor | None = None, mask: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Attend from ``x`` to ``context`` (to ``x`` itself when ``context`` is None).
+
+        Args:
+            x: Query tokens (B, N, D).
+            context: Key/value tokens (B, M, Dc), or None for self-attention.
+            mask: Boolean (N, M) or (B, N, M); True = may attend. Every row needs at least one True,
+                otherwise that query's output is NaN.
+
+        Returns:
+            (B, N, D)
+        """
+        context = x if context is None else context
+        q = rearrange(self.to_q(x), "b n (h d) -> b h n d", h=self.num_heads)
+        k = rearrange(self.to_k(context), "b m (h d) -> b h m d", h=self.num_heads)
+        v = rearrange(self.to_v(context), "b m (h d) -> b h m d", h=self.num_heads)
+        if mask is not None and mask.dim() == 3:
+            mask = rearrange(mask, "b n m -> b 1 n m")  # broadcast over heads
+        # SDPA applies dropout_p whatever the module's mode, so gate it on self.training.
+        out = F.scaled_dot_product_attention(
+            q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0
+        )
+        out = rearrange(out, "b h n d -> b n (h d)")
+        return self.out_dropout(self.to_out(out))
+
+
+class GEGLUFeedForward(nn.Module):
+    """diffusers' default `FeedForward`: Linear(dim -> 2 * hidden), ``a * gelu(gate)``, Linear(hidden -> dim).
+
+    Args:
+        dim: Token width.
+        mult: Hidden width as a multiple of ``dim``.
+        dropout: Dropout after the gated activation.
+    """
+
+    def __init__(self, dim: int, mult: int = 4, dropout: float = 0.0):
+        super().__init__()
+        hidden = dim * mult
+        self.proj_in = nn.Linear(dim, 2 * hidden)
+        self.dropout = nn.Dropout(dropout)
+        self.proj_out = nn.Linear(hidden, dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, N, D) -> (B, N, D)."""
+        # The first half is the value, the second the gate, as in diffusers' GEGLU.
+        value, gate = self.proj_in(x).chunk(2, dim=-1)
+        return self.proj_out(self.dropout(value * F.gelu(gate)))
+
+
+class TransformerBlock(nn.Module):
+    """Pre-LN block: [self-attention] -> [cross-attention] -> GEGLU feed-forward, each with a residual.
+
+    Args:
+        dim: Token width D.
+        num_heads: Attention heads, each of ``dim // num_heads`` channels.
+        cross_attention_dim: Width Dc of the condition tokens; ``None`` builds no cross-attention.
+        self_attention: Whether to build the self-attention sub-layer. The perceiver's first block has
+            cross-attention only.
+        dropout: Dropout on the attention weights (training only), after each attention's output
+            projection and inside the feed-forward. The official code (diffusers' `Attention`) has no
+            dropout on the attention weights; the paper asks for dropout "on each attention block".
+    """
+
+    def __init__(
+        self,
+        dim: int,
+        num_heads: int = 8,
+        cross_attention_dim: int | None = None,
+        self_attention: bool = True,
+        dropout: float = 0.1,
+    ):
+        super().__init__()
+        if not self_attention and cross_attention_dim is None:
+            raise ValueError(
+                f"a block needs self- or cross-attention, got {self_attention=}, {cross_attention_dim=}"
+            )
+        self.self_attn_norm = nn.LayerNorm(dim) if self_attention else None
+        self.self_attn = MultiHeadAttention(dim, num_heads, dropout=dropout) if self_attention else None
+        has_cross = cross_attention_dim is not None
+        self.cross_attn_norm = nn.LayerNorm(dim) if has_cross else None
+        self.cross_attn = (
+            MultiHeadAttention(dim, num_heads, context_dim=cross_attention_dim, dropout=dropout)
+            if has_cross
+            else None
+        )
+        self.ff_norm = nn.LayerNorm(dim)
+        self.ff = GEGLUFeedForward(dim, dropout=dropout)
+
+    def forward(
+        self,
+        x: torch.Tensor,
+        cond: torch.Tensor | None = None,
+        self_mask: torch.Tensor | None = None,
+        cross_mask: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Run the block.
+
+        Args:
+            x: Tokens (B, N, D).
+            cond: Condition tokens (B, M, Dc); required when the block has cross-attention.
+            self_mask: Boolean (N, N), True = attend; None attends everywhere.
+            cross_mask: Boolean (N, M), True = attend; None attends everywhere.
+
+        Returns:
+            (B, N, D)
+        """
+        if self.self_attn is not None:
+            x = x + self.self_attn(self.self_attn_norm(x), mask=self_mask)
+        if self.cross_attn is not None:
+            if cond is None:
+                raise ValueError("this block has cross-attention: cond (B, M, Dc) is required, got None")
+            # The condition tokens are not normalized here: the callers normalize them once up front.
+            x = x + self.cross_attn(self.cross_attn_norm(x), context=cond, mask=cross_mask)
+        return x + self.ff(self.ff_norm(x))

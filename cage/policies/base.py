@@ -1,0 +1,376 @@
+"""DiffusionPolicy: the LightningModule every policy subclasses.
+
+It owns what is the same for CAGE, DP and RISE-lite: the DDIM noise schedule, the epsilon loss, the
+denoising loop, the action codec (normalization restored from the checkpoint), optimizers and
+schedules, `predict_action` in the robot frame, and export to / loading from a policy folder.
+A subclass says what it observes (`data_spec`), how it encodes observations and how it predicts noise.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, Literal
+
+import lightning.pytorch as pl
+import torch
+import torch.nn.functional as F
+from diffusers import DDIMScheduler
+from diffusers.optimization import get_cosine_schedule_with_warmup
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from cage import constants as K
+from cage.data.actions import ActionCodec, pose10_to_matrix
+from cage.data.augment import eval_transform
+from cage.data.spec import DataSpec
+from cage.utils import atomic_directory
+
+CONFIG_NAME = "config.json"
+WEIGHTS_NAME = "model.safetensors"
+NORMALIZER_NAME = "normalizer.json"
+MANIFEST_NAME = "manifest.json"
+
+
+class DiffusionPolicy(pl.LightningModule):
+    """Shared training, sampling and export logic of the diffusion policies.
+
+    Args:
+        cameras: cameras the policy observes, in encoding order.
+        obs_horizon: T_o, observation steps per prediction.
+        action_horizon: T_a, predicted action steps.
+        action_representation: "relative" to the last observed TCP pose, or "absolute".
+        image_size: side of the square image crop the encoder sees.
+        resize_size: side frames are resized to before cropping (256 for a 224 crop).
+        num_train_timesteps: diffusion steps in training (official CAGE: 100).
+        num_inference_steps: DDIM steps when sampling actions (official CAGE evaluation: 16).
+        beta_schedule: diffusers beta schedule (official: "squaredcos_cap_v2").
+        lr: peak learning rate of AdamW.
+        weight_decay: AdamW weight decay; norms, biases and embeddings get none.
+        betas: AdamW betas.
+        warmup_steps: linear warm-up steps of the cosine schedule.
+        encoder_lr_ratio: learning-rate factor for the image encoder's trainable weights.
+    """
+
+    def __init__(
+        self,
+        cameras: Sequence[str] = ("fixed", "in_hand"),
+        obs_horizon: int = 4,
+        action_horizon: int = 20,
+        action_representation: Literal["relative", "absolute"] = "relative",
+        image_size: int = 224,
+        resize_size: int = 256,
+        num_train_timesteps: int = 100,
+        num_inference_steps: int = 16,
+        beta_schedule: str = "squaredcos_cap_v2",
+        lr: float = 1e-4,
+        weight_decay: float = 1e-2,
+        betas: tuple[float, float] = (0.9, 0.999),
+        warmup_steps: int = 500,
+        encoder_lr_ratio: float = 1.0,
+    ) -> None:
+        super().__init__()
+        if num_inference_steps < 1 or num_inference_steps > num_train_timesteps:
+            raise ValueError(
+                f"need 1 <= num_inference_steps <= num_train_timesteps, got {num_inference_steps=}"
+            )
+        self.cameras = tuple(cameras)
+        self.obs_horizon = obs_horizon
+        self.action_horizon = action_horizon
+        self.image_size = image_size
+        self.resize_size = resize_size
+        self.num_inference_steps = num_inference_steps
+        self.lr, self.weight_decay, self.betas = lr, weight_decay, tuple(betas)
+        self.warmup_steps, self.encoder_lr_ratio = warmup_steps, encoder_lr_ratio
+        # Values from the official CAGE code; the other arguments stay diffusers defaults
+        # (clip_sample=True, set_alpha_to_one=True), as there. Never rely on diffusers' own defaults
+        # (1000 steps, linear): they are not the paper's.
+        self.noise_scheduler = DDIMScheduler(
+            num_train_timesteps=num_train_timesteps,
+            beta_start=1e-4,
+            beta_end=0.02,
+            beta_schedule=beta_schedule,
+            prediction_type="epsilon",
+        )
+        self.action_codec = ActionCodec(action_representation)
+        self.data_manifest: dict[str, Any] | None = None
+
+    # ----------------------------------------------------------------------------------------------
+    # What a subclass provides
+    # ----------------------------------------------------------------------------------------------
+
+    @property
+    def data_spec(self) -> DataSpec:
+        """What this policy consumes; the data module serves exactly this."""
+        return DataSpec(
+            cameras=self.cameras,
+            obs_horizon=self.obs_horizon,
+            action_horizon=self.action_horizon,
+            image_size=self.image_size,
+            resize_size=self.resize_size,
+            action_representation=self.action_codec.representation,
+        )
+
+    def encode_observations(self, batch: dict[str, Any]) -> torch.Tensor:
+        """Observation batch -> the condition of the noise predictor."""
+        raise NotImplementedError
+
+    def predict_noise(
+        self, noisy_actions: torch.Tensor, timesteps: torch.Tensor, cond: torch.Tensor, batch: dict[str, Any]
+    ) -> torch.Tensor:
+        """(B, T_a, 10) noisy actions, (B,) diffusion steps -> (B, T_a, 10) predicted noise."""
+        raise NotImplementedError
+
+    def encoder_parameters(self) -> list[nn.Parameter]:
+        """Trainable parameters of the image encoder (they get `encoder_lr_ratio`)."""
+        return []
+
+    def referenced_state_keys(self) -> set[str]:
+        """State-dict keys of frozen pretrained weights that are referenced by name, never saved."""
+        return set()
+
+    def prepare_for_inference(self) -> None:
+        """Make the policy faster for deployment (e.g. merge LoRA); it is not trained afterwards."""
+
+    # ----------------------------------------------------------------------------------------------
+    # Diffusion
+    # ----------------------------------------------------------------------------------------------
+
+    def compute_loss(self, batch: dict[str, Any]) -> torch.Tensor:
+        """Epsilon-prediction MSE on the T_a action steps.
+
+        Args:
+            batch: ``ACTION`` (B, T_a, 10) normalized actions plus the observations the policy reads.
+        """
+        actions = batch[K.ACTION]
+        cond = self.encode_observations(batch)
+        noise = torch.randn_like(actions)
+        timesteps = torch.randint(
+            0, self.noise_scheduler.config.num_train_timesteps, (actions.shape[0],), device=actions.device
+        )
+        noisy_actions = self.noise_scheduler.add_noise(actions, noise, timesteps)
+        return F.mse_loss(self.predict_noise(noisy_actions, timesteps, cond, batch), noise)
+
+    @torch.no_grad()
+    def sample_actions(self, batch: dict[str, Any], num_inference_steps: int | None = None) -> torch.Tensor:
+        """DDIM sampling of normalized actions (B, T_a, 10) given an observation batch."""
+        cond = self.encode_observations(batch)
+        batch_size = cond.shape[0]
+        scheduler = DDIMScheduler.from_config(self.noise_scheduler.config)
+        scheduler.set_timesteps(num_inference_steps or self.num_inference_steps)
+        actions = torch.randn(
+            batch_size, self.action_horizon, K.ACTION_DIM, device=cond.device, dtype=cond.dtype
+        )
+        for t in scheduler.timesteps:
+            timesteps = torch.full((batch_size,), int(t), device=cond.device, dtype=torch.long)
+            noise = self.predict_noise(actions, timesteps, cond, batch)
+            actions = scheduler.step(noise, t, actions).prev_sample
+        return actions
+
+    @torch.no_grad()
+    def predict_action(self, obs: dict[str, Any]) -> torch.Tensor:
+        """Observations straight from the robot -> an action chunk in the robot frame.
+
+        Args:
+            obs: ``IMAGES``: camera -> uint8 (B, T_o, H, W, 3) raw RGB frames (any size; resized and
+                centre-cropped here exactly as in validation); ``PROPRIO``: (B, T_o, 10) absolute TCP
+                poses (xyz, rot6d, width) in the robot frame, the last one being the current state.
+
+        Returns:
+            (B, T_a, 10) absolute target poses (xyz, rot6d, width) in the robot frame.
+        """
+        proprio = torch.as_tensor(obs[K.PROPRIO], dtype=torch.float32, device=self.device)
+        missing = set(self.cameras) - set(obs[K.IMAGES])
+        if missing:
+            raise KeyError(f"predict_action: observation lacks cameras {sorted(missing)}")
+        images = {}
+        for camera in self.cameras:
+            frames = torch.as_tensor(obs[K.IMAGES][camera])  # (B, T_o, H, W, 3)
+            b, t = frames.shape[:2]
+            crops = eval_transform(frames.flatten(0, 1), self.image_size, self.resize_size)
+            images[camera] = crops.reshape(b, t, *crops.shape[1:]).to(self.device)  # (B, T_o, 3, S, S)
+        reference, _ = pose10_to_matrix(proprio[:, -1])
+        batch = {K.IMAGES: images, K.PROPRIO: self.action_codec.encode(proprio, reference)}
+        return self.action_codec.decode(self.sample_actions(batch).float(), reference)
+
+    # ----------------------------------------------------------------------------------------------
+    # Lightning
+    # ----------------------------------------------------------------------------------------------
+
+    def setup(self, stage: str) -> None:
+        datamodule = getattr(self.trainer, "datamodule", None) if self._trainer is not None else None
+        codec = getattr(datamodule, "action_codec", None)
+        if stage == "fit" and codec is not None:
+            # The bounds come from the data; from here on they travel with the checkpoint.
+            if codec.representation != self.action_codec.representation:
+                raise ValueError(
+                    f"data module encodes {codec.representation!r} actions, policy expects "
+                    f"{self.action_codec.representation!r}"
+                )
+            self.action_codec.set_bounds(
+                codec.workspace_low.tolist(), codec.workspace_high.tolist(), float(codec.width_max)
+            )
+            self.data_manifest = getattr(datamodule, "manifest", None)
+
+    def training_step(self, batch: dict[str, Any], batch_idx: int) -> torch.Tensor:
+        loss = self.compute_loss(batch)
+        self.log("train/loss", loss, prog_bar=True, batch_size=batch[K.ACTION].shape[0])
+        return loss
+
+    def validation_step(self, batch: dict[str, Any], batch_idx: int) -> None:
+        batch_size = batch[K.ACTION].shape[0]
+        self.log("val/loss", self.compute_loss(batch), prog_bar=True, sync_dist=True, batch_size=batch_size)
+        errors = self.action_errors(self.sample_actions(batch), batch)
+        for name, value in errors.items():
+            self.log(f"val/{name}", value, sync_dist=True, batch_size=batch_size)
+
+    def test_step(self, batch: dict[str, Any], batch_idx: int) -> None:
+        errors = self.action_errors(self.sample_actions(batch), batch)
+        for name, value in errors.items():
+            self.log(f"test/{name}", value, sync_dist=True, batch_size=batch[K.ACTION].shape[0])
+
+    def predict_step(self, batch: dict[str, Any], batch_idx: int) -> torch.Tensor:
+        return self.action_codec.decode(self.sample_actions(batch).float(), batch[K.REFERENCE_POSE])
+
+    def action_errors(self, sampled: torch.Tensor, batch: dict[str, Any]) -> dict[str, torch.Tensor]:
+        """Errors of sampled actions against the demonstration, in the robot frame (metres, degrees)."""
+        reference = batch[K.REFERENCE_POSE]
+        predicted = self.action_codec.decode(sampled.float(), reference)
+        target = self.action_codec.decode(batch[K.ACTION].float(), reference)
+        pose_p, width_p = pose10_to_matrix(predicted)
+        pose_t, width_t = pose10_to_matrix(target)
+        relative = pose_p[..., :3, :3].transpose(-1, -2) @ pose_t[..., :3, :3]
+        cos = ((relative.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1.0, 1.0)
+        return {
+            "xyz_error_m": (pose_p[..., :3, 3] - pose_t[..., :3, 3]).norm(dim=-1).mean(),
+            "rotation_error_deg": torch.rad2deg(torch.acos(cos)).mean(),
+            "width_error_m": (width_p - width_t).abs().mean(),
+        }
+
+    def configure_optimizers(self) -> dict[str, Any]:
+        encoder_ids = {id(p) for p in self.encoder_parameters()}
+        groups: dict[tuple[bool, bool], list[nn.Parameter]] = {}
+        for module_name, module in self.named_modules():
+            for name, param in module.named_parameters(recurse=False):
+                if not param.requires_grad:
+                    continue
+                no_decay = (
+                    param.ndim < 2
+                    or isinstance(module, (nn.Embedding, nn.LayerNorm, nn.GroupNorm))
+                    or "embedding" in f"{module_name}.{name}"
+                    or name == "latents"
+                )
+                groups.setdefault((id(param) in encoder_ids, no_decay), []).append(param)
+        param_groups = [
+            {
+                "params": params,
+                "lr": self.lr * (self.encoder_lr_ratio if is_encoder else 1.0),
+                "weight_decay": 0.0 if no_decay else self.weight_decay,
+            }
+            for (is_encoder, no_decay), params in sorted(groups.items())
+        ]
+        optimizer = torch.optim.AdamW(param_groups, lr=self.lr, betas=self.betas)
+        total_steps = max(int(self.trainer.estimated_stepping_batches), 1)
+        scheduler = get_cosine_schedule_with_warmup(
+            optimizer, min(self.warmup_steps, total_steps), total_steps
+        )
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
+
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        # Frozen pretrained weights are loaded by name in __init__; copying them into every
+        # checkpoint would add ~1.2 GB (DINOv2-L) per file, twice with EMA.
+        for key in ("state_dict", "current_model_state"):
+            if key in checkpoint:
+                for name in self.referenced_state_keys():
+                    checkpoint[key].pop(name, None)
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        # Put the referenced weights back so that loading stays strict for everything else.
+        own = self.state_dict()
+        for key in ("state_dict", "current_model_state"):
+            if key in checkpoint:
+                for name in self.referenced_state_keys():
+                    checkpoint[key].setdefault(name, own[name])
+
+    # ----------------------------------------------------------------------------------------------
+    # Export
+    # ----------------------------------------------------------------------------------------------
+
+    def policy_config(self) -> dict[str, Any]:
+        """class_path + init_args that rebuild this policy (from the saved hyper-parameters)."""
+        init_args = {k: v for k, v in dict(self.hparams).items() if not k.startswith("_")}
+        cls = type(self)
+        return {"class_path": f"{cls.__module__}.{cls.__qualname__}", "init_args": _jsonable(init_args)}
+
+    def save_pretrained(self, folder: str | Path, extra_files: dict[str, str] | None = None) -> Path:
+        """Write a self-describing policy folder, atomically.
+
+        Contents: ``config.json`` (class and init args), ``model.safetensors`` (every weight except
+        frozen pretrained ones, which are referenced by name or path in the config),
+        ``normalizer.json`` (the action codec), ``manifest.json`` (the training data's manifest),
+        plus ``extra_files`` (name -> text), e.g. the resolved training config.
+        """
+        referenced = self.referenced_state_keys()
+        state = {
+            k: v.detach().cpu().contiguous() for k, v in self.state_dict().items() if k not in referenced
+        }
+        with atomic_directory(Path(folder)) as tmp:
+            save_file(state, str(tmp / WEIGHTS_NAME), metadata={"format": "pt"})
+            (tmp / CONFIG_NAME).write_text(json.dumps(self.policy_config(), indent=2))
+            (tmp / NORMALIZER_NAME).write_text(json.dumps(self.action_codec.bounds(), indent=2))
+            if self.data_manifest is not None:
+                (tmp / MANIFEST_NAME).write_text(json.dumps(self.data_manifest, indent=2))
+            for name, text in (extra_files or {}).items():
+                (tmp / name).write_text(text)
+        return Path(folder)
+
+    @classmethod
+    def from_pretrained(
+        cls, folder: str | Path, map_location: str | torch.device = "cpu", inference: bool = True
+    ) -> DiffusionPolicy:
+        """Rebuild a policy exported by `save_pretrained` (no pickle: JSON + safetensors only).
+
+        Args:
+            folder: the exported policy folder.
+            map_location: device to load onto.
+            inference: put the policy in eval mode and call `prepare_for_inference` (merges LoRA).
+        """
+        folder = Path(folder)
+        config_path = folder / CONFIG_NAME
+        if not config_path.is_file():
+            raise FileNotFoundError(f"{config_path}: not a cage policy folder (no {CONFIG_NAME})")
+        config = json.loads(config_path.read_text())
+        module_name, _, class_name = config["class_path"].rpartition(".")
+        policy_cls = getattr(importlib.import_module(module_name), class_name, None)
+        if not (isinstance(policy_cls, type) and issubclass(policy_cls, cls)):
+            raise TypeError(f"{config_path}: class_path {config['class_path']!r} is not a {cls.__name__}")
+        policy = policy_cls(**config["init_args"])
+        state = load_file(str(folder / WEIGHTS_NAME), device=str(map_location))
+        missing, unexpected = policy.load_state_dict(state, strict=False)
+        missing = set(missing) - policy.referenced_state_keys()
+        if missing or unexpected:
+            raise KeyError(
+                f"{folder / WEIGHTS_NAME}: weights do not match {config['class_path']}: "
+                f"missing {sorted(missing)[:5]}, unexpected {sorted(unexpected)[:5]}"
+            )
+        manifest_path = folder / MANIFEST_NAME
+        if manifest_path.is_file():
+            policy.data_manifest = json.loads(manifest_path.read_text())
+        policy = policy.to(map_location)
+        if inference:
+            policy.eval()
+            policy.prepare_for_inference()
+        return policy
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ValueError(f"cannot export a non-finite hyper-parameter {value!r}")
+    return value

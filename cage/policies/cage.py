@@ -1,0 +1,144 @@
+"""CAGE: DINOv2 + LoRA encoder -> causal observation perceiver -> Attn-UNet diffusion head.
+
+Xia et al., "CAGE: Causal Attention Enables Data-Efficient Generalizable Robotic Manipulation".
+Defaults are the paper's configuration (Appendix, "Implementation Details"; official configs
+`cage-real.yaml` + `model/attn_unet.yaml`): 115,339,530 trainable parameters.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any, Literal
+
+import torch
+from torch import nn
+
+from cage import constants as K
+from cage.nn import AttnUnet1D, CausalObservationPerceiver, DINOv2Encoder, timestep_embedding
+from cage.policies.base import DiffusionPolicy
+
+
+class CAGE(DiffusionPolicy):
+    """The CAGE policy.
+
+    Args:
+        cameras: cameras in encoding order (official: fixed, then in-hand).
+        obs_horizon: T_o; also the number of perceiver latents.
+        action_horizon: T_a.
+        action_representation: "relative" (paper) or "absolute".
+        image_size: encoder input side (224: 256 patch tokens with patch 14).
+        resize_size: frames are resized to this before the crop (256).
+        backbone: DINOv2 weights by Hugging Face name or local folder (pretrained, frozen), or a
+            size name "vits14" / "vitb14" / "vitl14" / "vitg14" for random weights (tests, presets).
+        backbone_overrides: Dinov2Config fields over a size name (e.g. a tiny encoder for CPU).
+        token_dim: dimension of observation tokens, perceiver and UNet condition.
+        lora_rank: LoRA rank on DINOv2's q/k/v projections (one adapter per camera).
+        lora_alpha: LoRA alpha (rsLoRA scaling alpha / sqrt(rank)).
+        lora_dropout: LoRA dropout.
+        perceiver_layers: causal self-attention blocks after the cross-attention block.
+        perceiver_heads: attention heads in the perceiver.
+        perceiver_dropout: dropout in the perceiver's blocks.
+        unet_down_dims: channel widths of the Attn-UNet levels.
+        unet_layers_per_block: ResNet (+ attention) layers per UNet level.
+        unet_kernel_size: temporal convolution kernel of the UNet.
+        unet_heads: attention heads in the UNet.
+        unet_step_embed_dim: diffusion-step embedding size.
+        **kwargs: training and sampling options of `DiffusionPolicy` (lr, num_inference_steps, ...).
+    """
+
+    def __init__(
+        self,
+        cameras: Sequence[str] = ("fixed", "in_hand"),
+        obs_horizon: int = 4,
+        action_horizon: int = 20,
+        action_representation: Literal["relative", "absolute"] = "relative",
+        image_size: int = 224,
+        resize_size: int = 256,
+        backbone: str = "facebook/dinov2-large",
+        backbone_overrides: dict[str, Any] | None = None,
+        token_dim: int = 512,
+        lora_rank: int = 16,
+        lora_alpha: int = 16,
+        lora_dropout: float = 0.1,
+        perceiver_layers: int = 4,
+        perceiver_heads: int = 8,
+        perceiver_dropout: float = 0.1,
+        unet_down_dims: Sequence[int] = (256, 512, 1024),
+        unet_layers_per_block: int = 2,
+        unet_kernel_size: int = 3,
+        unet_heads: int = 8,
+        unet_step_embed_dim: int = 512,
+        **kwargs: Any,
+    ) -> None:
+        super().__init__(
+            cameras=cameras,
+            obs_horizon=obs_horizon,
+            action_horizon=action_horizon,
+            action_representation=action_representation,
+            image_size=image_size,
+            resize_size=resize_size,
+            **kwargs,
+        )
+        self.save_hyperparameters()
+        # 1. Image encoder: one frozen DINOv2 shared by the cameras, one LoRA adapter per camera.
+        self.encoder = DINOv2Encoder(
+            cameras=self.cameras,
+            backbone=backbone,
+            backbone_overrides=backbone_overrides,
+            out_dim=token_dim,
+            lora_rank=lora_rank,
+            lora_alpha=lora_alpha,
+            lora_dropout=lora_dropout,
+        )
+        # Learnable, initialised as in the official code: sinusoidal over time, zeros per camera.
+        self.obs_time_embedding = nn.Parameter(
+            timestep_embedding(torch.arange(obs_horizon), token_dim)[None, None, :, None, :]
+        )  # (1, 1, T_o, 1, D)
+        self.camera_embedding = nn.Parameter(
+            torch.zeros(1, len(self.cameras), 1, 1, token_dim)
+        )  # (1, N, 1, 1, D)
+        # 2. Causal observation perceiver: N_cam x T_o x L tokens -> T_o tokens.
+        self.perceiver = CausalObservationPerceiver(
+            num_latents=obs_horizon,
+            dim=token_dim,
+            num_layers=perceiver_layers,
+            num_heads=perceiver_heads,
+            dropout=perceiver_dropout,
+        )
+        # 3. Attn-UNet: FiLM for the diffusion step, cross-attention to the perceiver tokens.
+        self.noise_predictor = AttnUnet1D(
+            input_dim=K.ACTION_DIM,
+            cond_dim=token_dim,
+            down_dims=unet_down_dims,
+            layers_per_block=unet_layers_per_block,
+            kernel_size=unet_kernel_size,
+            num_heads=unet_heads,
+            step_embed_dim=unet_step_embed_dim,
+        )
+
+    def encode_observations(self, batch: dict[str, Any]) -> torch.Tensor:
+        """Images (camera -> (B, T_o, 3, S, S) uint8) -> perceiver tokens (B, T_o, D)."""
+        tokens = self.encoder(batch[K.IMAGES])  # (B, N, T_o, L, D)
+        tokens = tokens + self.obs_time_embedding + self.camera_embedding
+        return self.perceiver(tokens)  # (B, T_o, D)
+
+    def predict_noise(
+        self, noisy_actions: torch.Tensor, timesteps: torch.Tensor, cond: torch.Tensor, batch: dict[str, Any]
+    ) -> torch.Tensor:
+        """Proprioception (B, T_o, 10), clean, is prefixed to the noisy actions (B, T_a, 10); the
+        prediction on the prefix is dropped so the loss covers the T_a action steps only."""
+        proprio = batch[K.PROPRIO].to(noisy_actions.dtype)
+        sample = torch.cat([proprio, noisy_actions], dim=1)  # (B, T_o + T_a, 10)
+        return self.noise_predictor(sample, timesteps, cond)[:, self.obs_horizon :]
+
+    def encoder_parameters(self) -> list[nn.Parameter]:
+        return [p for p in self.encoder.parameters() if p.requires_grad]
+
+    def referenced_state_keys(self) -> set[str]:
+        if not self.encoder.pretrained:
+            return set()  # random-init base (tests, presets): it must be saved to be reproduced
+        return {f"encoder.{name}" for name, p in self.encoder.named_parameters() if not p.requires_grad}
+
+    def prepare_for_inference(self) -> None:
+        """Merge each camera's LoRA into its own copy of the base (faster, more memory)."""
+        self.encoder.merge_adapters()

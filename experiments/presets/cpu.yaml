@@ -1,0 +1,32 @@
+# A small CAGE that trains on 2 CPU cores: same classes, random-init tiny DINOv2, narrow perceiver and UNet.
+# Compose after a task config:  --config experiments/transport.yaml --config experiments/presets/cpu.yaml
+trainer:
+  accelerator: cpu
+  devices: 1
+  precision: 32-true
+  max_epochs: 20
+  check_val_every_n_epoch: 5
+  log_every_n_steps: 5
+data:
+  batch_size: 16
+  num_workers: 1
+model:
+  init_args:
+    image_size: 84
+    resize_size: 96
+    backbone: vits14
+    backbone_overrides:
+      hidden_size: 96
+      num_hidden_layers: 4
+      num_attention_heads: 3
+      image_size: 84
+    token_dim: 128
+    lora_rank: 8
+    lora_alpha: 8
+    perceiver_layers: 2
+    perceiver_heads: 4
+    unet_down_dims: [64, 128, 256]
+    unet_heads: 4
+    unet_step_embed_dim: 128
+    lr: 3.0e-4
+    warmup_steps: 50

@@ -1,0 +1,46 @@
+"""Shared fixtures: a tiny synthetic shard set written once per session, an isolated MLflow store."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+TRANSPORT = str(ROOT / "experiments" / "transport.yaml")
+CPU_PRESET = str(ROOT / "experiments" / "presets" / "cpu.yaml")
+TINY = str(ROOT / "tests" / "configs" / "tiny_cage.yaml")
+
+torch.set_num_threads(min(2, os.cpu_count() or 1))
+
+
+@pytest.fixture(scope="session", autouse=True)
+def isolated_mlflow(tmp_path_factory: pytest.TempPathFactory):
+    """Every MLflow write of the test session goes to a temporary sqlite store."""
+    root = tmp_path_factory.mktemp("mlflow")
+    old = os.environ.get("MLFLOW_TRACKING_URI")
+    os.environ["MLFLOW_TRACKING_URI"] = f"sqlite:///{root / 'mlflow.db'}"
+    yield os.environ["MLFLOW_TRACKING_URI"]
+    if old is None:
+        os.environ.pop("MLFLOW_TRACKING_URI", None)
+    else:
+        os.environ["MLFLOW_TRACKING_URI"] = old
+
+
+@pytest.fixture(scope="session")
+def synthetic_shards(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An odd number of short synthetic episodes (so rank splits are uneven)."""
+    from cage.data.sources.synthetic import write_synthetic
+
+    out = tmp_path_factory.mktemp("shards") / "synthetic"
+    write_synthetic(str(out), episodes=5, frames=12, image_size=32, seed=0)
+    return out
+
+
+def assert_same_bounds(actual: dict, expected: dict) -> None:
+    """Action-codec bounds (as from `ActionCodec.bounds()`) agree to float32 precision."""
+    assert actual["representation"] == expected["representation"]
+    for key in ("workspace_low", "workspace_high", "width_max"):
+        assert actual[key] == pytest.approx(expected[key], abs=1e-6), key

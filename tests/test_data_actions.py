@@ -1,0 +1,106 @@
+"""Pose math and the action codec (cage/data/actions.py)."""
+
+import pytest
+import torch
+
+from cage.data.actions import (
+    ActionCodec,
+    invert_pose,
+    matrix_to_pose10,
+    matrix_to_rot6d,
+    pose10_to_matrix,
+    rot6d_to_matrix,
+)
+
+LOW, HIGH, WIDTH_MAX = (0.2, -0.4, 0.0), (0.8, 0.4, 0.4), 0.1
+
+
+def random_rotations(n: int, generator: torch.Generator) -> torch.Tensor:
+    """(n, 3, 3) rotations from random unit quaternions (uniform over SO(3))."""
+    w, x, y, z = torch.nn.functional.normalize(torch.randn(n, 4, generator=generator, dtype=torch.float64)).T
+    rows = [
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ]
+    return torch.stack([torch.stack(row, -1) for row in rows], -2)
+
+
+def random_poses(shape: tuple[int, ...], generator: torch.Generator) -> torch.Tensor:
+    """(*shape, 10) poses inside the box, float32."""
+    n = int(torch.tensor(shape).prod())
+    low, high = torch.tensor(LOW), torch.tensor(HIGH)
+    xyz = low + (high - low) * torch.rand(n, 3, generator=generator)
+    rot6d = matrix_to_rot6d(random_rotations(n, generator)).float()
+    width = WIDTH_MAX * torch.rand(n, 1, generator=generator)
+    return torch.cat([xyz, rot6d, width], -1).reshape(*shape, 10)
+
+
+def test_rot6d_round_trip_on_random_rotations():
+    rotations = random_rotations(256, torch.Generator().manual_seed(0))
+    assert torch.allclose(
+        rotations @ rotations.transpose(-1, -2), torch.eye(3, dtype=torch.float64), atol=1e-12
+    )
+    recovered = rot6d_to_matrix(matrix_to_rot6d(rotations))
+    assert torch.allclose(recovered, rotations, atol=1e-12)
+
+
+def test_rot6d_to_matrix_orthonormalizes_noisy_input():
+    generator = torch.Generator().manual_seed(1)
+    noisy = matrix_to_rot6d(random_rotations(64, generator)) + 0.05 * torch.randn(
+        64, 6, generator=generator, dtype=torch.float64
+    )
+    rotations = rot6d_to_matrix(noisy)
+    assert torch.allclose(
+        rotations @ rotations.transpose(-1, -2), torch.eye(3, dtype=torch.float64), atol=1e-12
+    )
+    assert torch.allclose(torch.linalg.det(rotations), torch.ones(64, dtype=torch.float64), atol=1e-12)
+    # Gram-Schmidt keeps the direction of the first row.
+    assert torch.allclose(rotations[:, 0], torch.nn.functional.normalize(noisy[:, :3]), atol=1e-12)
+
+
+def test_pose10_matrix_round_trip_and_inverse():
+    poses = random_poses((32,), torch.Generator().manual_seed(2))
+    matrix, width = pose10_to_matrix(poses)
+    assert torch.allclose(matrix_to_pose10(matrix, width), poses, atol=1e-6)
+    assert torch.allclose(invert_pose(matrix) @ matrix, torch.eye(4).expand(32, 4, 4), atol=1e-5)
+
+
+@pytest.mark.parametrize("representation", ["relative", "absolute"])
+def test_codec_round_trip(representation):
+    generator = torch.Generator().manual_seed(3)
+    codec = ActionCodec(representation, LOW, HIGH, WIDTH_MAX)
+    poses = random_poses((8, 20), generator)  # (B, T_a, 10)
+    reference, _ = pose10_to_matrix(random_poses((8,), generator))  # (B, 4, 4)
+    encoded = codec.encode(poses, reference)
+    assert encoded.shape == poses.shape
+    assert torch.allclose(codec.decode(encoded, reference), poses, atol=1e-5)
+
+
+def test_relative_encoding_of_the_reference_is_the_identity():
+    codec = ActionCodec("relative", LOW, HIGH, WIDTH_MAX)
+    pose = random_poses((5, 1), torch.Generator().manual_seed(4))  # (B, 1, 10)
+    reference, width = pose10_to_matrix(pose[:, 0])
+    encoded = codec.encode(pose, reference)[:, 0]
+    assert torch.allclose(encoded[:, :3], torch.zeros(5, 3), atol=1e-6)
+    assert torch.allclose(encoded[:, 3:9], torch.tensor([1.0, 0, 0, 0, 1, 0]).expand(5, 6), atol=1e-6)
+    assert torch.allclose(encoded[:, 9], 2 * width / WIDTH_MAX - 1)
+
+
+def test_absolute_encoding_maps_the_box_to_unit_range():
+    codec = ActionCodec("absolute", LOW, HIGH, WIDTH_MAX)
+    identity6d = [1.0, 0, 0, 0, 1, 0]
+    corners = torch.tensor([[[*LOW, *identity6d, 0.0], [*HIGH, *identity6d, WIDTH_MAX]]])
+    encoded = codec.encode(corners)
+    assert torch.allclose(encoded[0, 0, [0, 1, 2, 9]], -torch.ones(4))
+    assert torch.allclose(encoded[0, 1, [0, 1, 2, 9]], torch.ones(4))
+
+
+def test_codec_rejects_bad_input():
+    codec = ActionCodec("relative", LOW, HIGH, WIDTH_MAX)
+    with pytest.raises(ValueError, match="reference"):
+        codec.encode(torch.zeros(1, 2, 10))
+    with pytest.raises(ValueError, match="10-D"):
+        codec.encode(torch.zeros(1, 2, 9), torch.eye(4)[None])
+    with pytest.raises(ValueError, match="high > low"):
+        ActionCodec("absolute", HIGH, LOW, WIDTH_MAX)

@@ -1,0 +1,315 @@
+"""Windows, augmentation and DemoDataModule: ranks, workers, epochs, validation split, errors."""
+
+import collections
+import json
+import random
+import shutil
+from types import SimpleNamespace
+
+import lightning as L
+import numpy as np
+import pytest
+import torch
+
+from cage.constants import (
+    ACTION,
+    ACTION_IS_PAD,
+    DEPTH,
+    EPISODE_INDEX,
+    EXTRINSICS,
+    FRAME_INDEX,
+    IMAGES,
+    INTRINSICS,
+    PROPRIO,
+    REFERENCE_POSE,
+)
+from cage.data import shards
+from cage.data.actions import pose10_to_matrix
+from cage.data.augment import Augmenter, center_crop, eval_transform, preprocess_frames
+from cage.data.datamodule import DemoDataModule, EpochDataLoader, split_episodes
+from cage.data.shards import ShardError, iter_episodes, resolve_shards, write_shards
+from cage.data.sources.synthetic import synthetic_episodes
+from cage.data.spec import DataSpec
+from cage.data.windows import plan_rank, split_for_worker, window_indices
+
+NUM_EPISODES, NUM_FRAMES = 6, 8
+SPEC = DataSpec(
+    cameras=("fixed", "in_hand"),
+    obs_horizon=2,
+    action_horizon=3,
+    image_size=24,
+    resize_size=28,
+    depth_cameras=("fixed",),
+)
+
+
+@pytest.fixture(scope="module")
+def shard_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("dm") / "set"
+    episodes = synthetic_episodes(NUM_EPISODES, frames_per_episode=NUM_FRAMES, image_size=32, seed=3)
+    write_shards(episodes, out, episodes_per_shard=2, progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def raw_episodes(shard_dir):
+    """The episodes as stored (after JPEG), by index."""
+    return {entry["index"]: episode for entry, episode in iter_episodes(resolve_shards(shard_dir))}
+
+
+def make_datamodule(shards, rank=0, world_size=1, epoch=0, **kwargs):
+    kwargs = {"batch_size": 4, "num_workers": 0, "val_episodes": 1, "spec": SPEC, **kwargs}
+    datamodule = DemoDataModule(str(shards), **kwargs)
+    # Stands in for the Trainer attributes the data module reads (rank, world size, epoch).
+    datamodule.trainer = SimpleNamespace(global_rank=rank, world_size=world_size, current_epoch=epoch)
+    datamodule.setup("fit")
+    return datamodule
+
+
+def windows_of(loader):
+    """(episode, frame) of every sample, batch by batch."""
+    return [list(zip(b[EPISODE_INDEX].tolist(), b[FRAME_INDEX].tolist(), strict=True)) for b in loader]
+
+
+def test_window_indices_clip_and_pad():
+    obs, action, is_pad = window_indices(num_frames=5, t=0, obs_horizon=3, action_horizon=2)
+    assert obs.tolist() == [0, 0, 0] and action.tolist() == [0, 1] and not is_pad.any()
+    obs, action, is_pad = window_indices(num_frames=5, t=3, obs_horizon=3, action_horizon=4)
+    assert obs.tolist() == [1, 2, 3] and action.tolist() == [3, 4, 4, 4]
+    assert is_pad.tolist() == [False, False, True, True]
+
+
+@pytest.mark.parametrize("world_size", [1, 2, 3, 4])
+def test_plan_serves_every_window_with_equal_whole_batches(world_size):
+    rng = random.Random(world_size)
+    for _ in range(20):
+        lengths = [(episode, rng.randint(1, 9)) for episode in rng.sample(range(50), rng.randint(1, 6))]
+        batch_size, num_workers = rng.randint(1, 5), rng.randint(1, 3)
+        everything = {(e, t) for e, n in lengths for t in range(n)}
+        per_rank = [plan_rank(lengths, rank, world_size, batch_size) for rank in range(world_size)]
+        assert len({len(p) for p in per_rank}) == 1 and len(per_rank[0]) % batch_size == 0
+        assert len(per_rank[0]) == -(-len(everything) // (world_size * batch_size)) * batch_size
+        served = [w for p in per_rank for w in p]
+        assert set(served) == everything
+        assert (
+            len(served) - len(everything) < world_size * batch_size + world_size
+        )  # duplicates: padding only
+        for windows in per_rank:
+            parts = [split_for_worker(windows, batch_size, w, num_workers) for w in range(num_workers)]
+            assert [w for part in parts for w in part] == windows
+            assert all(len(part) % batch_size == 0 for part in parts)
+
+
+def test_two_ranks_two_workers_cover_each_window_once_per_epoch(shard_dir):
+    orders = []
+    for epoch in (0, 1):
+        per_rank = []
+        for rank in (0, 1):
+            datamodule = make_datamodule(shard_dir, rank, 2, epoch, num_workers=2, batch_size=3)
+            loader = datamodule.train_dataloader()
+            batches = windows_of(loader)
+            assert len(batches) == len(loader) == 7 and all(len(b) == 3 for b in batches)
+            per_rank.append([w for b in batches for w in b])
+        train, val = set(datamodule.train_set.episodes), set(datamodule.val_set.episodes)
+        assert len(val) == 1 and not train & val
+        everything = {(e, t) for e in train for t in range(NUM_FRAMES)}  # 40 windows
+        served = per_rank[0] + per_rank[1]  # ceil(40 / (2 * 3)) * 3 = 21 per rank
+        assert set(served) == everything
+        assert sum((collections.Counter(served) - collections.Counter(everything)).values()) == 2
+        assert not set(per_rank[0]) & set(per_rank[1])  # each rank pads with its own windows
+        orders.append(served)
+    assert orders[0] != orders[1]
+
+
+def test_each_episode_decoded_once_per_pass(shard_dir):
+    datamodule = make_datamodule(shard_dir, val_episodes=2)
+    for dataset, loader in ((datamodule.train_set, datamodule.train_dataloader()),
+                            (datamodule.val_set, datamodule.val_dataloader())):  # fmt: skip
+        shards.DECODE_COUNTER.clear()
+        assert sum(len(b) for b in windows_of(loader)) >= len(dataset.episodes) * NUM_FRAMES
+        assert shards.DECODE_COUNTER["episodes"] == len(dataset.episodes)
+        assert shards.DECODE_COUNTER["frames"] == len(dataset.episodes) * NUM_FRAMES * len(SPEC.cameras)
+
+
+def test_batches_follow_the_contract_and_decode_back_to_the_episode(shard_dir, raw_episodes):
+    datamodule = make_datamodule(shard_dir, val_episodes=2)
+    codec = datamodule.action_codec
+    batches = list(datamodule.val_dataloader())
+    batch = batches[0]
+    assert set(batch[IMAGES]) == {"fixed", "in_hand"} and set(batch[DEPTH]) == {"fixed"}
+    assert batch[IMAGES]["fixed"].shape == (4, 2, 3, 24, 24) and batch[IMAGES]["fixed"].dtype == torch.uint8
+    assert batch[PROPRIO].shape == (4, 2, 10) and batch[ACTION].shape == (4, 3, 10)
+    assert batch[DEPTH]["fixed"].shape == (4, 2, 32, 32) and batch[DEPTH]["fixed"].dtype == torch.float32
+    assert batch[INTRINSICS]["fixed"].shape == (4, 3, 3) and batch[EXTRINSICS]["fixed"].shape == (4, 4, 4)
+    for batch in batches:
+        for i, (episode, t) in enumerate(
+            zip(batch[EPISODE_INDEX].tolist(), batch[FRAME_INDEX].tolist(), strict=True)
+        ):
+            raw = raw_episodes[episode]
+            obs, action, is_pad = window_indices(NUM_FRAMES, t, SPEC.obs_horizon, SPEC.action_horizon)
+            reference = torch.from_numpy(raw.proprio[t])
+            assert torch.allclose(batch[REFERENCE_POSE][i], pose10_to_matrix(reference)[0])
+            decoded = codec.decode(batch[ACTION][i], batch[REFERENCE_POSE][i])
+            assert torch.allclose(decoded, torch.from_numpy(raw.action[action]), atol=1e-5)
+            assert torch.allclose(
+                codec.decode(batch[PROPRIO][i], batch[REFERENCE_POSE][i])[-1], reference, atol=1e-5
+            )
+            assert batch[ACTION_IS_PAD][i].tolist() == is_pad.tolist()
+            # Validation sees the inference transform: no augmentation.
+            expected = eval_transform(raw.frames["in_hand"][obs], SPEC.image_size, SPEC.resize_size)
+            assert torch.equal(batch[IMAGES]["in_hand"][i], expected)
+            depth = torch.from_numpy(raw.depth["fixed"][obs].astype(np.float32) / 1000.0)
+            assert torch.equal(batch[DEPTH]["fixed"][i], depth)
+
+
+def test_validation_is_held_out_by_episode_and_deterministic():
+    episodes = list(range(10))
+    train, val = split_episodes(episodes, 0.2, seed=42)
+    assert len(val) == 2 and sorted(train + val) == episodes
+    assert split_episodes(episodes, 0.2, seed=42) == (train, val)
+    assert len(split_episodes(episodes, 3, seed=0)[1]) == 3
+    assert len(split_episodes([4, 9], 0.1, seed=0)[1]) == 1  # at least one with >= 2 episodes
+    assert split_episodes([4], 0.1, seed=0) == ([4], [])
+    assert split_episodes(episodes, 0, seed=0) == (episodes, [])
+    with pytest.raises(ValueError, match="val_episodes"):
+        split_episodes(episodes, 10, seed=0)
+
+
+def test_no_validation_when_disabled(shard_dir):
+    datamodule = make_datamodule(shard_dir, val_episodes=0)
+    assert datamodule.val_dataloader() == [] and len(datamodule.train_set.episodes) == NUM_EPISODES
+
+
+def test_color_jitter_is_one_draw_shared_by_cameras_and_frames():
+    frame = torch.randint(
+        0, 256, (1, 3, 28, 28), dtype=torch.uint8, generator=torch.Generator().manual_seed(0)
+    )
+    images = {"fixed": frame.repeat(3, 1, 1, 1), "in_hand": frame.repeat(3, 1, 1, 1)}  # (T_o, 3, R, R)
+    augment = Augmenter(24, color_jitter=True, jitter_p=1.0)
+    out = augment(images, seed=5)
+    reference = out["fixed"][0]
+    assert not torch.equal(reference, center_crop(frame[0], 24))  # the jitter was applied
+    assert all(torch.equal(x, reference) for camera in out.values() for x in camera)
+    assert torch.equal(augment(images, seed=5)["in_hand"], out["in_hand"])  # seeded
+    assert not torch.equal(augment(images, seed=6)["fixed"], out["fixed"])
+
+
+def test_geometric_augmentation_shared_across_frames_of_one_camera():
+    frame = torch.randint(
+        0, 256, (1, 3, 28, 28), dtype=torch.uint8, generator=torch.Generator().manual_seed(1)
+    )
+    images = {"fixed": frame.repeat(2, 1, 1, 1), "in_hand": frame.repeat(2, 1, 1, 1)}
+    augment = Augmenter(24, color_jitter=False, geometric_cameras=("fixed",))
+    state = torch.get_rng_state()
+    outs = [augment(images, seed=seed) for seed in range(4)]
+    assert torch.equal(torch.get_rng_state(), state)  # the caller's RNG is left alone
+    for out in outs:
+        assert out["fixed"].shape == (2, 3, 24, 24) and torch.equal(out["fixed"][0], out["fixed"][1])
+        assert torch.equal(out["in_hand"], center_crop(images["in_hand"], 24))
+    assert any(not torch.equal(out["fixed"][0], center_crop(frame[0], 24)) for out in outs)
+
+
+def test_preprocess_accepts_numpy_and_tensors():
+    frames = np.random.default_rng(0).integers(0, 256, (2, 30, 40, 3), dtype=np.uint8)
+    frames.flags.writeable = False
+    out = preprocess_frames(frames, 20)
+    assert out.shape == (2, 3, 20, 20) and out.dtype == torch.uint8
+    assert torch.equal(out, preprocess_frames(torch.from_numpy(frames.copy()), 20))
+    assert eval_transform(frames, 16, 20).shape == (2, 3, 16, 16)
+
+
+def test_bounds_from_manifest_with_margin_or_given(shard_dir):
+    datamodule = make_datamodule(shard_dir)
+    stats = datamodule.manifest["stats"]
+    bounds = datamodule.action_codec.bounds()
+    expected_low = np.minimum(stats["proprio"]["min"][:3], stats["action"]["min"][:3]) - 0.05
+    np.testing.assert_allclose(bounds["workspace_low"], expected_low, atol=1e-6)
+    assert bounds["width_max"] == pytest.approx(max(stats["proprio"]["max"][9], stats["action"]["max"][9]))
+    given = make_datamodule(shard_dir, workspace_low=[0, -1, 0], workspace_high=[1, 1, 0.5], width_max=0.1)
+    assert given.action_codec.bounds()["workspace_high"] == [1.0, 1.0, 0.5]
+    with pytest.raises(ValueError, match="workspace_low and workspace_high"):
+        DemoDataModule(str(shard_dir), workspace_low=[0, 0, 0])
+
+
+def test_spec_the_data_cannot_serve_is_named(shard_dir):
+    for spec, camera in (
+        (DataSpec(cameras=("fixed", "wrist"), obs_horizon=1, action_horizon=1), "wrist"),
+        (
+            DataSpec(cameras=("fixed",), obs_horizon=1, action_horizon=1, depth_cameras=("in_hand",)),
+            "in_hand",
+        ),
+    ):
+        with pytest.raises(ShardError, match=rf"manifest\.json: .*camera '{camera}'"):
+            make_datamodule(shard_dir, spec=spec)
+    with pytest.raises(ValueError, match="needs a DataSpec"):
+        DemoDataModule(str(shard_dir)).setup("fit")
+
+
+def test_errors_in_workers_surface_clearly(shard_dir, tmp_path):
+    broken = shutil.copytree(shard_dir, tmp_path / "set")
+    manifest = json.loads((broken / "manifest.json").read_text())
+    manifest["cameras"]["fixed"]["height"] = 30
+    (broken / "manifest.json").write_text(json.dumps(manifest))
+    loader = make_datamodule(broken, num_workers=2).train_dataloader()
+    with pytest.raises(
+        ShardError, match=r"shard-00000\d\.tar \[ep00000\d\]: 'rgb\.fixed\.000000\.jpg' is 32x32"
+    ):
+        list(loader)
+
+
+def test_truncated_shard_fails_in_setup(shard_dir, tmp_path):
+    broken = shutil.copytree(shard_dir, tmp_path / "set")
+    shard = broken / "shard-000001.tar"
+    shard.write_bytes(shard.read_bytes()[: shard.stat().st_size // 2])
+    with pytest.raises(ShardError, match=r"shard-000001\.tar: .*truncated"):
+        make_datamodule(broken)
+
+
+def test_epoch_loader_needs_fresh_workers(shard_dir):
+    with pytest.raises(ValueError, match="non-persistent"):
+        EpochDataLoader(make_datamodule(shard_dir).train_set, num_workers=1, persistent_workers=True)
+
+
+class _RecordingModule(L.LightningModule):
+    """The smallest policy: declares its DataSpec and records which windows it was fed."""
+
+    data_spec = SPEC
+
+    def __init__(self):
+        super().__init__()
+        self.layer = torch.nn.Linear(10, 10)
+        self.seen = collections.defaultdict(list)
+
+    def training_step(self, batch, batch_idx):
+        windows = zip(batch[EPISODE_INDEX].tolist(), batch[FRAME_INDEX].tolist(), strict=True)
+        self.seen[("train", self.current_epoch)].extend(windows)
+        return torch.nn.functional.mse_loss(self.layer(batch[PROPRIO]), batch[PROPRIO])
+
+    def validation_step(self, batch, batch_idx):
+        self.seen[("val", self.current_epoch)].extend(batch[EPISODE_INDEX].tolist())
+
+    def configure_optimizers(self):
+        return torch.optim.SGD(self.parameters(), lr=0.01)
+
+
+# Lightning warns that an IterableDataset's length may be wrong with several workers; ours is exact.
+@pytest.mark.filterwarnings("ignore:Your `IterableDataset` has `__len__` defined")
+def test_fit_takes_spec_from_the_policy_and_epochs_from_the_trainer(shard_dir):
+    module = _RecordingModule()
+    datamodule = DemoDataModule(str(shard_dir), batch_size=8, num_workers=0, val_episodes=1)
+    trainer = L.Trainer(
+        max_epochs=2,
+        accelerator="cpu",
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        num_sanity_val_steps=0,
+    )
+    trainer.fit(module, datamodule=datamodule)
+    train, val = set(datamodule.train_set.episodes), set(datamodule.val_set.episodes)
+    everything = {(e, t) for e in train for t in range(NUM_FRAMES)}
+    for epoch in (0, 1):
+        assert sorted(module.seen[("train", epoch)]) == sorted(everything)
+        assert set(module.seen[("val", epoch)]) == val
+    assert module.seen[("train", 0)] != module.seen[("train", 1)]

@@ -1,0 +1,125 @@
+"""The CAGE policy: what trains, what the loss and the sampler see, export round trips."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+from transformers import Dinov2Config, Dinov2Model
+
+from cage import constants as K
+from cage.data.actions import matrix_to_pose10
+from cage.policies import CAGE, DiffusionPolicy
+from tests.conftest import assert_same_bounds
+
+TINY_BACKBONE = {"hidden_size": 32, "num_hidden_layers": 2, "num_attention_heads": 2, "image_size": 28}
+
+
+def tiny_cage(**overrides) -> CAGE:
+    kwargs = dict(
+        image_size=28,
+        resize_size=32,
+        backbone="vits14",
+        backbone_overrides=TINY_BACKBONE,
+        token_dim=32,
+        lora_rank=4,
+        lora_alpha=4,
+        perceiver_layers=1,
+        perceiver_heads=2,
+        unet_down_dims=(16, 32, 64),
+        unet_heads=2,
+        unet_step_embed_dim=32,
+        num_inference_steps=4,
+    )
+    kwargs.update(overrides)
+    return CAGE(**kwargs)
+
+
+def batch_for(policy: CAGE, batch_size: int = 2) -> dict:
+    s, t_o = policy.image_size, policy.obs_horizon
+    reference = torch.eye(4).expand(batch_size, 4, 4).clone()
+    reference[:, :3, 3] = torch.tensor([0.5, 0.0, 0.2])
+    return {
+        K.IMAGES: {
+            c: torch.randint(0, 255, (batch_size, t_o, 3, s, s), dtype=torch.uint8) for c in policy.cameras
+        },
+        K.PROPRIO: torch.randn(batch_size, t_o, 10) * 0.1,
+        K.ACTION: torch.randn(batch_size, policy.action_horizon, 10).clamp(-1, 1),
+        K.REFERENCE_POSE: reference,
+    }
+
+
+def test_only_lora_projections_embeddings_perceiver_and_unet_train() -> None:
+    policy = tiny_cage()
+    for name, param in policy.named_parameters():
+        trainable = (
+            "lora_" in name
+            or name.startswith(("encoder.projections", "perceiver.", "noise_predictor."))
+            or name in ("obs_time_embedding", "camera_embedding")
+        )
+        assert param.requires_grad == trainable, name
+
+
+def test_loss_backpropagates_to_every_trainable_part() -> None:
+    torch.manual_seed(0)
+    policy = tiny_cage()
+    loss = policy.compute_loss(batch_for(policy))
+    loss.backward()
+    assert torch.isfinite(loss)
+    for name, param in policy.named_parameters():
+        if param.requires_grad and "lora_A" not in name:  # lora_A gets a gradient once lora_B != 0
+            assert param.grad is not None, f"no gradient for {name}"
+
+
+def test_sampling_and_predict_action_shapes() -> None:
+    policy = tiny_cage().eval()
+    batch = batch_for(policy)
+    sampled = policy.sample_actions(batch)
+    assert sampled.shape == (2, policy.action_horizon, 10)
+    pose = matrix_to_pose10(batch[K.REFERENCE_POSE], torch.full((2,), 0.05))
+    raw = torch.randint(0, 255, (2, policy.obs_horizon, 48, 64, 3), dtype=torch.uint8)
+    obs = {
+        K.IMAGES: {c: raw for c in policy.cameras},
+        K.PROPRIO: pose[:, None].expand(2, policy.obs_horizon, 10),
+    }
+    actions = policy.predict_action(obs)
+    assert actions.shape == (2, policy.action_horizon, 10)
+    with pytest.raises(KeyError, match="in_hand"):
+        policy.predict_action({K.IMAGES: {"fixed": raw}, K.PROPRIO: obs[K.PROPRIO]})
+
+
+def test_export_round_trip_gives_the_same_actions(tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    policy = tiny_cage().eval()
+    policy.action_codec.set_bounds([0.1, -0.3, 0.0], [0.7, 0.3, 0.4], 0.09)
+    policy.save_pretrained(tmp_path / "policy")
+    loaded = DiffusionPolicy.from_pretrained(tmp_path / "policy")  # merges LoRA for inference
+    assert isinstance(loaded, CAGE)
+    assert_same_bounds(loaded.action_codec.bounds(), policy.action_codec.bounds())
+    batch = batch_for(policy)
+    torch.manual_seed(1)
+    expected = policy.sample_actions(batch)
+    torch.manual_seed(1)
+    assert torch.allclose(loaded.sample_actions(batch), expected, atol=1e-4)
+
+
+def test_pretrained_base_is_referenced_not_copied(tmp_path: Path) -> None:
+    """With a backbone loaded from a folder, the export holds only the trainable weights and reloads."""
+    base = Dinov2Model(Dinov2Config(**TINY_BACKBONE, intermediate_size=64))
+    base.save_pretrained(tmp_path / "dinov2")
+    policy = tiny_cage(backbone=str(tmp_path / "dinov2"), backbone_overrides=None).eval()
+    policy.save_pretrained(tmp_path / "policy")
+    from safetensors.torch import load_file
+
+    saved = load_file(str(tmp_path / "policy" / "model.safetensors"))
+    assert not policy.referenced_state_keys() & set(saved)
+    assert all(not k.startswith("encoder.") or "lora_" in k or "projections" in k for k in saved)
+    loaded = DiffusionPolicy.from_pretrained(tmp_path / "policy", inference=False)
+    for key, value in policy.state_dict().items():
+        assert torch.equal(loaded.state_dict()[key], value), key
+
+
+def test_bad_export_folder_is_a_clear_error(tmp_path: Path) -> None:
+    with pytest.raises(FileNotFoundError, match="config.json"):
+        DiffusionPolicy.from_pretrained(tmp_path)

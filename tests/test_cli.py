@@ -45,6 +45,17 @@ def test_fit_exports_a_policy_that_reloads(synthetic_shards: Path, tmp_path: Pat
         assert (folder / name).is_file(), name
     assert list(folder.parent.glob("checkpoints/*.ckpt")), "Lightning checkpoints are written too"
 
+    # Lightning checkpoints load without unpickling objects, and the CLI resumes and validates from them.
+    last = folder.parent / "checkpoints" / "last.ckpt"
+    checkpoint = torch.load(last, weights_only=True, map_location="cpu")
+    assert "current_model_state" in checkpoint  # EMA: averaged weights in state_dict, live ones beside
+    main(fit_args(synthetic_shards, "--trainer.max_epochs", "2", "--trainer.limit_train_batches", "3",
+                  "--trainer.limit_val_batches", "1", "--trainer.default_root_dir", str(tmp_path / "resumed"),
+                  "--ckpt_path", str(last)))  # fmt: skip
+    main(["validate", "--config", TRANSPORT, "--config", TINY, "--data.shards", str(synthetic_shards),
+          "--trainer.limit_val_batches", "1", "--trainer.default_root_dir", str(tmp_path / "validate"),
+          "--ckpt_path", str(last)])  # fmt: skip
+
     policy = DiffusionPolicy.from_pretrained(folder)
     normalizer = json.loads((folder / "normalizer.json").read_text())
     assert_same_bounds(policy.action_codec.bounds(), normalizer)

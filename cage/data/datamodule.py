@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 import random
+import warnings
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
@@ -41,6 +42,9 @@ from cage.data.windows import (
     shuffle_buffer,
     split_for_worker,
 )
+
+# Our __len__ is exact: each worker serves its own whole batches (see `split_for_worker`).
+warnings.filterwarnings("ignore", message="Your `IterableDataset` has `__len__` defined")
 
 # Margin around the xyz range seen in the data when the workspace box is taken from the manifest.
 WORKSPACE_MARGIN = 0.05
@@ -319,6 +323,13 @@ class DemoDataModule(L.LightningDataModule):
         self._require(self.train_set)
         # No held-out episodes: an empty list makes Lightning skip validation.
         return [] if self.val_set is None else self._loader(self.val_set)
+
+    def test_dataloader(self) -> DataLoader | list:
+        """The held-out episodes (there is no separate test split in a demonstration set)."""
+        return self.val_dataloader()
+
+    def predict_dataloader(self) -> DataLoader | list:
+        return self.val_dataloader()
 
     def _loader(self, dataset: WindowStream) -> DataLoader:
         return EpochDataLoader(

@@ -161,12 +161,11 @@ class DiffusionPolicy(pl.LightningModule):
         batch_size = cond.shape[0]
         scheduler = DDIMScheduler.from_config(self.noise_scheduler.config)
         scheduler.set_timesteps(num_inference_steps or self.num_inference_steps)
-        actions = torch.randn(
-            batch_size, self.action_horizon, K.ACTION_DIM, device=cond.device, dtype=cond.dtype
-        )
+        # The sample stays float32 under bf16 autocast: DDIM updates are small differences.
+        actions = torch.randn(batch_size, self.action_horizon, K.ACTION_DIM, device=cond.device)
         for t in scheduler.timesteps:
             timesteps = torch.full((batch_size,), int(t), device=cond.device, dtype=torch.long)
-            noise = self.predict_noise(actions, timesteps, cond, batch)
+            noise = self.predict_noise(actions, timesteps, cond, batch).float()
             actions = scheduler.step(noise, t, actions).prev_sample
         return actions
 
@@ -218,6 +217,7 @@ class DiffusionPolicy(pl.LightningModule):
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> torch.Tensor:
         loss = self.compute_loss(batch)
         self.log("train/loss", loss, prog_bar=True, batch_size=batch[K.ACTION].shape[0])
+        self.log("train/lr", self.trainer.optimizers[0].param_groups[0]["lr"], batch_size=1)
         return loss
 
     def validation_step(self, batch: dict[str, Any], batch_idx: int) -> None:

@@ -8,14 +8,14 @@ TORCH_SPEC ?= torch==2.14.1 torchvision==0.29.1
 PYTEST_ARGS ?=
 DEMO_DIR ?= outputs/demo
 
-.PHONY: install test demo lint clean
+.PHONY: install test demo lint clean bench
 
 install: $(VENV)/.installed
 
 $(VENV)/.installed: pyproject.toml Makefile
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet $(TORCH_SPEC) -e '.[dev]'
+	$(PY) -m pip install --quiet $(TORCH_SPEC) -e '.[dev,sim]'
 	touch $@
 
 test: install
@@ -27,6 +27,11 @@ demo: install
 	$(CAGE) fit --config experiments/transport.yaml --config experiments/presets/cpu.yaml \
 		--data.shards $(DEMO_DIR)/shards --trainer.max_epochs 6 --trainer.check_val_every_n_epoch 3 \
 		--trainer.default_root_dir $(DEMO_DIR)/runs
+
+# Inference latency of CAGE, DP and RISE-lite at full size on this machine, as ratios to DP (a few minutes
+# on 2 CPU cores); the table goes to benchmarks/results/latency.{md,json}.
+bench: install
+	$(PY) benchmarks/latency.py
 
 lint: install
 	$(VENV)/bin/ruff check cage tests

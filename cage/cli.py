@@ -5,6 +5,10 @@
 - ``cage describe --config ... [--json]``: parameter counts of the configured policy, built on the
   meta device (nothing downloaded, nothing loaded).
 - ``cage data synthetic --out DIR --episodes N``: a small synthetic shard set.
+- ``cage data generate --task transport --episodes 50 --out DIR [--workers 2]``: scripted expert
+  demonstrations in the simulator's training scene (`cage.data.sources.sim`).
+- ``cage evaluate --ckpt POLICY --task transport [--levels default] [--trials 15] --out DIR``: closed-loop
+  evaluation in the simulator, stage-wise success per generalization level (`cage.evaluation`).
 """
 
 from __future__ import annotations
@@ -28,7 +32,8 @@ from cage.policies.base import DiffusionPolicy
 
 EXTRA_COMMANDS = {
     "describe": "parameter counts of the configured policy (offline, meta device)",
-    "data": "write data sets: `cage data synthetic --out DIR --episodes N`",
+    "data": "write data sets: `cage data {synthetic,generate} --out DIR --episodes N` (generate: --task)",
+    "evaluate": "closed-loop evaluation in cage.sim: `cage evaluate --ckpt POLICY --task transport`",
 }
 
 
@@ -126,11 +131,28 @@ def describe_main(argv: list[str]) -> int:
 def data_main(argv: list[str]) -> int:
     from jsonargparse import CLI
 
+    from cage.data.sources.sim import generate
     from cage.data.sources.synthetic import write_synthetic
 
-    result = CLI({"synthetic": write_synthetic}, args=argv, as_positional=False)
+    result = CLI({"synthetic": write_synthetic, "generate": generate}, args=argv, as_positional=False)
     if result is not None:
         print(result)
+    return 0
+
+
+def evaluate_main(argv: list[str]) -> int:
+    """``cage evaluate --ckpt POLICY --task TASK [--levels default] [--trials 15] [--out DIR] ...``."""
+    from jsonargparse import ArgumentParser
+
+    from cage.evaluation import evaluate, format_table
+
+    parser = ArgumentParser(prog="cage evaluate", description="Closed-loop evaluation in cage.sim per level.")
+    parser.add_argument("--ckpt", required=True, help="exported policy folder (`cage fit`/`save_pretrained`)")
+    # Every other option comes from evaluate's signature and docstring.
+    parser.add_function_arguments(evaluate, skip={"policy_folder"})
+    options = parser.parse_args(argv).as_dict()
+    results = evaluate(options.pop("ckpt"), **options)
+    print(format_table(results))
     return 0
 
 
@@ -141,12 +163,16 @@ def main(argv: list[str] | None = None) -> int:
         return describe_main(argv[1:])
     if argv and argv[0] == "data":
         return data_main(argv[1:])
+    if argv and argv[0] == "evaluate":
+        return evaluate_main(argv[1:])
     if not argv or argv[0] in ("-h", "--help"):
         print("cage: train and evaluate visuomotor diffusion policies\n")
         print("  cage {fit,validate,test,predict} --config CONFIG ...   (LightningCLI; `cage fit --help`)")
         for name, text in EXTRA_COMMANDS.items():
             print(f"  cage {name:<10} {text}")
         print()
+        if not argv:
+            return 2
     CageCLI(args=None if from_sys_argv else argv)
     return 0
 

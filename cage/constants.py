@@ -6,11 +6,13 @@ T_a: action horizon, S: the policy's image size):
 - ``IMAGES``: dict camera -> uint8 (B, T_o, 3, S, S), RGB, augmented during training.
 - ``DEPTH``: dict camera -> float32 (B, T_o, H, W), metres, full resolution (only when requested).
 - ``INTRINSICS``: dict camera -> float32 (B, 3, 3) (only with depth).
-- ``EXTRINSICS``: dict camera -> float32 (B, 4, 4) camera-to-robot-base (only with depth, when known).
+- ``EXTRINSICS``: dict camera -> float32 (B, 4, 4) camera-to-robot-base (depth cameras and the action
+  frame, when known).
 - ``PROPRIO``: float32 (B, T_o, 10), normalized like the actions.
 - ``ACTION``: float32 (B, T_a, 10), normalized (cage.data.actions.ActionCodec).
 - ``ACTION_IS_PAD``: bool (B, T_a), True where the window ran past the episode end.
-- ``REFERENCE_POSE``: float32 (B, 4, 4), absolute TCP pose at the last observation step, robot frame.
+- ``REFERENCE_POSE``: float32 (B, 4, 4), absolute TCP pose at the last observation step, in the robot
+  frame, or in the camera frame named by the policy's ``DataSpec.action_frame`` (as proprio and actions).
 - ``EPISODE_INDEX``, ``FRAME_INDEX``: int64 (B,), where the window's last observation comes from.
 """
 

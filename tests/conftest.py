@@ -5,8 +5,13 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import pytest
-import torch
+# On a shared CPU, OpenMP threads that spin while a sibling thread is descheduled make small ops 5-10x
+# slower (the suite took 3x longer on 2 busy cores); passive waiting costs nothing here. Set before torch
+# loads its OpenMP runtime.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import pytest  # noqa: E402
+import torch  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 TRANSPORT = str(ROOT / "experiments" / "transport.yaml")

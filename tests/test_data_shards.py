@@ -69,8 +69,10 @@ def test_round_trip_loses_nothing(episodes, shard_dir):
         "depth_size": [SIZE, SIZE],
         "intrinsics": True,
         "extrinsics": True,
+        "camera_to_base": episodes[0].extrinsics["fixed"].tolist(),  # the same in every episode
     }
     assert manifest["cameras"]["in_hand"]["depth"] is False
+    assert manifest["cameras"]["in_hand"]["camera_to_base"] is None
     actions = np.concatenate([e.action for e in episodes]).astype(np.float64)
     for field, reduce in (("min", np.min), ("max", np.max), ("mean", np.mean), ("std", np.std)):
         np.testing.assert_allclose(manifest["stats"]["action"][field], reduce(actions, axis=0), atol=1e-9)

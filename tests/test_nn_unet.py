@@ -9,7 +9,7 @@ import torch
 from diffusers.models.embeddings import get_timestep_embedding
 
 from cage.nn.embeddings import DiffusionStepEmbedding, timestep_embedding
-from cage.nn.unet1d import AttnUnet1D
+from cage.nn.unet1d import AttnUnet1D, ConditionalUnet1D
 
 SMALL = dict(input_dim=10, cond_dim=16, down_dims=(16, 32, 64), num_groups=4, num_heads=2, step_embed_dim=16)
 
@@ -135,3 +135,56 @@ def test_diffusion_step_embedding_shape_and_count():
     embedding = DiffusionStepEmbedding()
     assert count(embedding) == 2_099_712
     assert embedding(torch.tensor([0, 50])).shape == (2, 512)
+
+
+# ---------------------------------------------------------------------------------- ConditionalUnet1D (DP)
+
+FILM_SMALL = dict(input_dim=10, global_cond_dim=12, down_dims=(16, 32, 64), num_groups=4, step_embed_dim=8)
+
+
+def test_conditional_unet_at_the_dp_baseline_configuration_has_the_official_count():
+    with torch.device("meta"):
+        unet = ConditionalUnet1D(global_cond_dim=2 * 2 * 512, down_dims=(256, 512, 1024), kernel_size=5)
+    assert count(unet) == 92_355_466  # REFERENCE.md section 4
+    assert count(unet.step_embedding) == 128 * 512 + 512 + 512 * 128 + 128
+    assert isinstance(unet.step_embedding.act, torch.nn.Mish)
+    # DP's layout: the first level reads the raw actions; n - 1 up levels, each upsampling.
+    assert unet.down_blocks[0].resnets[0].block1[0].in_channels == 10
+    assert len(unet.up_blocks) == 2
+    assert all(isinstance(level.resample, torch.nn.ConvTranspose1d) for level in unet.up_blocks)
+    assert isinstance(unet.down_blocks[-1].resample, torch.nn.Identity)
+    assert all(len(level.attentions) == 0 for level in (*unet.down_blocks, unet.mid_block, *unet.up_blocks))
+
+
+@pytest.mark.parametrize("length", [16, 15, 1])
+def test_conditional_unet_shapes_and_token_or_flat_condition(length: int):
+    torch.manual_seed(0)
+    unet = ConditionalUnet1D(**FILM_SMALL).eval()
+    sample, tokens = torch.randn(2, length, 10), torch.randn(2, 3, 4)
+    out = unet(sample, torch.tensor([3, 70]), tokens)
+    assert out.shape == (2, length, 10) and torch.isfinite(out).all()
+    torch.testing.assert_close(unet(sample, torch.tensor([3, 70]), tokens.flatten(1)), out)
+
+
+def test_conditional_unet_film_reads_step_and_condition_and_every_parameter_trains():
+    torch.manual_seed(0)
+    unet = ConditionalUnet1D(**FILM_SMALL)
+    sample, cond = torch.randn(2, 16, 10), torch.randn(2, 12)
+    out = unet(sample, torch.tensor([1, 2]), cond)
+    assert not torch.allclose(out, unet(sample, torch.tensor([1, 2]), cond + 1.0))
+    assert not torch.allclose(out, unet(sample, torch.tensor([5, 6]), cond))
+    out.square().mean().backward()
+    missing = [name for name, p in unet.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
+    assert missing == []
+
+
+def test_conditional_unet_shift_only_film_and_bad_arguments():
+    shift_only = ConditionalUnet1D(**FILM_SMALL, film_scale=False)
+    assert shift_only.down_blocks[0].resnets[0].film[1].out_features == 16  # shift only, no scale
+    assert shift_only(torch.randn(1, 8, 10), 3, torch.randn(1, 12)).shape == (1, 8, 10)
+    with pytest.raises(ValueError, match="expected self.global_cond_dim=12"):
+        shift_only(torch.randn(1, 8, 10), 3, torch.randn(1, 13))
+    with pytest.raises(ValueError, match="kernel_size=4"):
+        ConditionalUnet1D(kernel_size=4)
+    with pytest.raises(ValueError, match="global_cond_dim=0"):
+        ConditionalUnet1D(global_cond_dim=0)

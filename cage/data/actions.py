@@ -63,6 +63,22 @@ def invert_pose(pose: torch.Tensor) -> torch.Tensor:
     return inverse
 
 
+def change_frame(transform: torch.Tensor, pose10: torch.Tensor) -> torch.Tensor:
+    """Express poses in another frame: ``transform @ pose`` for each, the gripper width unchanged.
+
+    Args:
+        transform: (4, 4) or (..., 4, 4) rigid transform from the poses' frame to the new one (e.g. the
+            inverse camera-to-base extrinsics, to go from the robot base to the camera frame).
+        pose10: (..., T, 10) poses.
+
+    Returns:
+        (..., T, 10) the same poses in the new frame.
+    """
+    _check_last_dim(pose10)
+    pose, width = pose10_to_matrix(pose10)
+    return matrix_to_pose10(transform.to(pose.dtype)[..., None, :, :] @ pose, width)
+
+
 class ActionCodec(nn.Module):
     """Robot-frame 10-D poses <-> the normalized space the diffusion model works in.
 

@@ -89,6 +89,36 @@ def eval_transform(frames: np.ndarray | torch.Tensor, image_size: int, resize_si
     return center_crop(preprocess_frames(frames, resize_size), image_size)
 
 
+def eval_crop_source_pixels(
+    height: int, width: int, image_size: int, resize_size: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Where each pixel of the `eval_transform` crop comes from in the full-resolution frame.
+
+    The geometry of `preprocess_chw` + `center_crop` (torchvision's crop anchors, pixel centres of the
+    resize at ``(i + 0.5) * scale - 0.5``), so that per-pixel data of the full frame (e.g. depth) can be
+    read at exactly the pixels the policy sees.
+
+    Args:
+        height: H of the full frame.
+        width: W of the full frame.
+        image_size: S, the side of the crop.
+        resize_size: R, the side the centre square is resized to before cropping.
+
+    Returns:
+        float32 (S,) row and (S,) column coordinates in the full frame (pixel centres at integers).
+    """
+    side = min(height, width)
+    if resize_size < image_size:
+        raise ValueError(f"resize_size must be >= image_size, got {resize_size=} {image_size=}")
+    crop = int(round((resize_size - image_size) / 2.0))
+    square = (torch.arange(image_size, dtype=torch.float32) + crop + 0.5) * (side / resize_size) - 0.5
+
+    def anchor(extent: int) -> int:
+        return int(round((extent - side) / 2.0))
+
+    return square + anchor(height), square + anchor(width)
+
+
 class Augmenter:
     """Training augmentation of one sample's images.
 

@@ -30,7 +30,14 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 from cage.constants import IMAGES
 from cage.data.actions import ActionCodec
 from cage.data.augment import Augmenter, center_crop, sample_seed
-from cage.data.manifest import ShardSet, check_cameras, resolve_shards, verify_shards
+from cage.data.manifest import (
+    ShardSet,
+    box_in_camera_frame,
+    check_action_frame,
+    check_cameras,
+    resolve_shards,
+    verify_shards,
+)
 from cage.data.shards import iter_episodes
 from cage.data.spec import DataSpec
 from cage.data.windows import (
@@ -240,8 +247,10 @@ class DemoDataModule(L.LightningDataModule):
         color_jitter: colour-jitter training images (one draw per sample, shared by cameras and frames).
         geometric_augmentation: random perspective + resized crop on ``geometric_cameras`` in training.
         geometric_cameras: cameras that get the geometric augmentation (the fixed ones).
-        workspace_low: (x, y, z) lower corner of the normalization box in metres; None: the xyz range of
-            proprio and actions in the manifest statistics, widened by 5 cm on each side.
+        workspace_low: (x, y, z) lower corner of the normalization box in metres, in the frame the poses
+            are served in (``spec.action_frame``: a camera's); None: the xyz range of proprio and actions
+            in the manifest statistics, widened by 5 cm on each side (for a camera frame: the axis-aligned
+            box around that robot-frame box, through the manifest's ``camera_to_base``).
         workspace_high: (x, y, z) upper corner, given together with ``workspace_low``.
         width_max: gripper width mapped to +1; None: the largest width in the manifest statistics.
         shuffle_buffer: windows per worker in the streaming shuffle.
@@ -292,9 +301,12 @@ class DemoDataModule(L.LightningDataModule):
         spec = self._resolve_spec()
         shard_set = resolve_shards(self.shards)
         check_cameras(shard_set, spec.cameras, spec.depth_cameras)
+        if spec.action_frame is not None:
+            check_action_frame(shard_set, spec.action_frame)
         verify_shards(shard_set, spec.cameras, spec.depth_cameras)
         self.manifest = shard_set.manifest
-        self.action_codec = ActionCodec(spec.action_representation, *self._bounds(shard_set.manifest))
+        bounds = self._bounds(shard_set, spec.action_frame)
+        self.action_codec = ActionCodec(spec.action_representation, *bounds)
         train, val = split_episodes([e["index"] for e in shard_set.episodes], self.val_episodes, self.seed)
         rank, world_size = (self.trainer.global_rank, self.trainer.world_size) if self.trainer else (0, 1)
         common = dict(
@@ -357,13 +369,17 @@ class DemoDataModule(L.LightningDataModule):
             )
         return spec
 
-    def _bounds(self, manifest: dict[str, Any]) -> tuple[list[float], list[float], float]:
-        stats = manifest["stats"]
+    def _bounds(
+        self, shard_set: ShardSet, action_frame: str | None
+    ) -> tuple[list[float], list[float], float]:
+        stats = shard_set.manifest["stats"]
         if self.workspace_low is not None:
             low, high = list(self.workspace_low), list(self.workspace_high)
         else:
             low = np.minimum(stats["proprio"]["min"][:3], stats["action"]["min"][:3]) - WORKSPACE_MARGIN
             high = np.maximum(stats["proprio"]["max"][:3], stats["action"]["max"][:3]) + WORKSPACE_MARGIN
+            if action_frame is not None:
+                low, high = box_in_camera_frame(shard_set, action_frame, low, high)
             low, high = low.tolist(), high.tolist()
         width_max = self.width_max
         if width_max is None:

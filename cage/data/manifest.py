@@ -181,6 +181,42 @@ def check_cameras(shard_set: ShardSet, cameras: Collection[str], depth_cameras: 
             )
 
 
+def check_action_frame(shard_set: ShardSet, camera: str) -> None:
+    """Raise `ShardError` naming the manifest if ``camera`` cannot be an action frame (no extrinsics)."""
+    layout = shard_set.manifest["cameras"]
+    if camera not in layout or not layout[camera]["extrinsics"]:
+        raise ShardError(
+            f"{shard_set.manifest_path}: action_frame {camera!r} needs that camera's camera-to-base "
+            f"extrinsics, which the data lacks (cameras with extrinsics: "
+            f"{[c for c in layout if layout[c]['extrinsics']]})"
+        )
+
+
+def manifest_camera_to_base(manifest: dict[str, Any], camera: str) -> np.ndarray | None:
+    """The (4, 4) camera-to-base extrinsics every episode shares, or None (none recorded, or they differ)."""
+    matrix = manifest["cameras"].get(camera, {}).get("camera_to_base")  # absent in sets from before it
+    return None if matrix is None else np.asarray(matrix, dtype=np.float64)
+
+
+def box_in_camera_frame(
+    shard_set: ShardSet, camera: str, low: np.ndarray, high: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The axis-aligned box, in ``camera``'s frame, around a robot-frame box (it contains every pose).
+
+    Raises `ShardError` when the manifest has no single calibration for the camera.
+    """
+    camera_to_base = manifest_camera_to_base(shard_set.manifest, camera)
+    if camera_to_base is None:
+        raise ShardError(
+            f"{shard_set.manifest_path}: no single camera_to_base for {camera!r} (the episodes' calibrations "
+            "differ, or the set predates it): give data.workspace_low / workspace_high in the camera frame"
+        )
+    corners = np.array(np.meshgrid(*zip(low, high, strict=True), indexing="ij")).reshape(3, -1)  # (3, 8)
+    base_to_camera = np.linalg.inv(camera_to_base)
+    in_camera = base_to_camera[:3, :3] @ corners + base_to_camera[:3, 3:]
+    return in_camera.min(axis=1), in_camera.max(axis=1)
+
+
 def verify_shards(shard_set: ShardSet, cameras: Collection[str], depth_cameras: Collection[str] = ()) -> None:
     """Cheap integrity check before training: read only the tar headers and compare them to the manifest.
 

@@ -89,7 +89,8 @@ def write_shards(
 
     Every episode is validated and must have the same cameras, image sizes and depth/calibration
     layout as the first. The manifest holds: ``format``, ``writer_version``, ``fps``, ``jpeg_quality``,
-    ``depth_scale``, ``cameras`` (camera -> height, width, depth, depth_size, intrinsics, extrinsics),
+    ``depth_scale``, ``cameras`` (camera -> height, width, depth, depth_size, intrinsics, extrinsics, and
+    ``camera_to_base``: the 4x4 extrinsics when every episode has the same, else null),
     ``num_episodes``, ``num_frames``, ``shards`` (file, num_episodes, num_frames), ``episodes`` (index,
     key, shard, num_frames) and ``stats`` (action / proprio -> min, max, mean, std per dimension).
 
@@ -141,6 +142,7 @@ def _write_staged(episodes, staging: Path, per_shard: int, fps: float, quality: 
     layout: dict | None = None
     entries: list[dict] = []
     stats = {"action": RunningStats(), "proprio": RunningStats()}
+    calibration: dict[str, set[tuple[float, ...]]] = {}  # camera -> distinct extrinsics over the episodes
     writer: TarWriter | None = None
     try:
         for index, episode in enumerate(
@@ -167,11 +169,20 @@ def _write_staged(episodes, staging: Path, per_shard: int, fps: float, quality: 
             entries.append({"index": index, "key": key, "shard": shard, "num_frames": episode.num_frames})
             stats["action"].update(episode.action)
             stats["proprio"].update(episode.proprio)
+            for camera, matrix in episode.extrinsics.items():
+                calibration.setdefault(camera, set()).add(tuple(np.asarray(matrix, np.float64).ravel()))
     finally:
         if writer is not None:
             writer.close()
     if layout is None:
         raise ValueError("write_shards: no episodes to write")
+    for camera, fields in layout.items():
+        # The calibration deployment falls back on (e.g. to map camera-frame actions to the robot base):
+        # recorded only when every episode agrees on it.
+        matrices = calibration.get(camera, set())
+        fields["camera_to_base"] = (
+            np.reshape(next(iter(matrices)), (4, 4)).tolist() if len(matrices) == 1 else None
+        )
     shards: dict[str, dict] = {}
     for entry in entries:
         shard = shards.setdefault(

@@ -19,7 +19,11 @@ class DataSpec:
             ``image_size`` (CAGE: 256 -> 224, i.e. 224 / 0.875).
         action_representation: "relative" to the TCP pose at the last observation, or "absolute".
         depth_cameras: cameras whose depth (with intrinsics / extrinsics) the policy needs.
-        proprio: whether the policy reads proprioception.
+        proprio: whether the policy reads proprioception (the data always serves it: the relative
+            representation and the reference pose are computed from it).
+        action_frame: None for poses (proprio, actions, reference pose) in the robot base frame, or the
+            name of a fixed camera: poses are then served in that camera's frame, through each episode's
+            camera-to-base extrinsics (RISE's absolute actions in the camera frame).
     """
 
     cameras: tuple[str, ...]
@@ -30,6 +34,7 @@ class DataSpec:
     action_representation: Literal["relative", "absolute"] = "relative"
     depth_cameras: tuple[str, ...] = ()
     proprio: bool = True
+    action_frame: str | None = None
 
     def __post_init__(self) -> None:
         if not self.cameras:
@@ -40,3 +45,5 @@ class DataSpec:
             raise ValueError(f"resize_size must be >= image_size, got {self.resize_size=} {self.image_size=}")
         if self.action_representation not in ("relative", "absolute"):
             raise ValueError(f"unknown {self.action_representation=}; expected 'relative' or 'absolute'")
+        if self.action_frame is not None and not (isinstance(self.action_frame, str) and self.action_frame):
+            raise ValueError(f"action_frame must be None or a camera name, got {self.action_frame=}")

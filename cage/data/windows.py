@@ -29,7 +29,7 @@ from cage.constants import (
     PROPRIO,
     REFERENCE_POSE,
 )
-from cage.data.actions import ActionCodec, pose10_to_matrix
+from cage.data.actions import ActionCodec, change_frame, invert_pose, pose10_to_matrix
 from cage.data.augment import preprocess_frames
 from cage.data.episode import Episode
 from cage.data.spec import DataSpec
@@ -62,12 +62,12 @@ class DecodedEpisode:
     Attributes:
         index: episode index in the shard set.
         images: camera -> uint8 (T, 3, R, R), centre-cropped and resized to ``spec.resize_size``.
-        proprio: float32 (T, 10), robot frame, not normalized.
-        action: float32 (T, 10), robot frame, not normalized.
+        proprio: float32 (T, 10), not normalized, in the robot frame or ``spec.action_frame``.
+        action: float32 (T, 10), not normalized, in the same frame.
         depth: camera -> uint16 (T, H, W) at full resolution, in units of 1 / depth_scale metres.
         depth_scale: depth units per metre.
         intrinsics: camera -> float32 (3, 3).
-        extrinsics: camera -> float32 (4, 4) camera-to-base.
+        extrinsics: camera -> float32 (4, 4) camera-to-base, for the depth cameras and the action frame.
     """
 
     index: int
@@ -81,22 +81,33 @@ class DecodedEpisode:
 
     @classmethod
     def from_episode(cls, index: int, episode: Episode, spec: DataSpec, depth_scale: float) -> DecodedEpisode:
-        """Keep what ``spec`` asks for; frames are preprocessed here, once per episode."""
+        """Keep what ``spec`` asks for; frames are preprocessed and poses changed of frame here, once."""
 
-        def matrices(source: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
-            return {
-                c: torch.tensor(source[c], dtype=torch.float32) for c in spec.depth_cameras if c in source
-            }
+        def matrices(source: dict[str, np.ndarray], cameras: Sequence[str]) -> dict[str, torch.Tensor]:
+            return {c: torch.tensor(source[c], dtype=torch.float32) for c in cameras if c in source}
 
+        proprio, action = torch.from_numpy(episode.proprio.copy()), torch.from_numpy(episode.action.copy())
+        frame = spec.action_frame
+        extrinsics = matrices(episode.extrinsics, (*spec.depth_cameras, *([frame] if frame else [])))
+        if frame is not None:
+            if frame not in extrinsics:
+                raise ValueError(
+                    f"episode {index}: action_frame {frame!r} needs that camera's extrinsics, which the "
+                    f"episode lacks (it has them for {sorted(episode.extrinsics)})"
+                )
+            # Base -> camera: the inverse of the camera-to-base extrinsics, with this episode's calibration.
+            base_to_camera = invert_pose(extrinsics[frame].double())
+            proprio = change_frame(base_to_camera, proprio.double()).float()
+            action = change_frame(base_to_camera, action.double()).float()
         return cls(
             index=index,
             images={c: preprocess_frames(episode.frames[c], spec.resize_size) for c in spec.cameras},
-            proprio=torch.from_numpy(episode.proprio.copy()),
-            action=torch.from_numpy(episode.action.copy()),
+            proprio=proprio,
+            action=action,
             depth={c: episode.depth[c] for c in spec.depth_cameras},
             depth_scale=depth_scale,
-            intrinsics=matrices(episode.intrinsics),
-            extrinsics=matrices(episode.extrinsics),
+            intrinsics=matrices(episode.intrinsics, spec.depth_cameras),
+            extrinsics=extrinsics,
         )
 
     @property
@@ -108,9 +119,10 @@ class DecodedEpisode:
 
         Returns:
             ``IMAGES``: camera -> uint8 (T_o, 3, R, R) (cropped to S by augmentation or centre crop);
-            ``PROPRIO`` (T_o, 10) and ``ACTION`` (T_a, 10) in the robot frame; ``ACTION_IS_PAD`` (T_a,);
-            ``EPISODE_INDEX``, ``FRAME_INDEX``; with depth cameras also ``DEPTH`` camera -> float32
-            (T_o, H, W) metres, ``INTRINSICS`` (3, 3) and, when known, ``EXTRINSICS`` (4, 4).
+            ``PROPRIO`` (T_o, 10) and ``ACTION`` (T_a, 10) in the robot frame (or ``spec.action_frame``);
+            ``ACTION_IS_PAD`` (T_a,); ``EPISODE_INDEX``, ``FRAME_INDEX``; with depth cameras also ``DEPTH``
+            camera -> float32 (T_o, H, W) metres and ``INTRINSICS`` (3, 3); ``EXTRINSICS`` camera ->
+            (4, 4) for the depth cameras and the action frame, where known.
         """
         obs, act, is_pad = window_indices(self.num_frames, t, spec.obs_horizon, spec.action_horizon)
         obs_t, act_t = torch.from_numpy(obs), torch.from_numpy(act)
@@ -128,16 +140,17 @@ class DecodedEpisode:
                 for c, d in self.depth.items()
             }
             sample[INTRINSICS] = self.intrinsics
-            if self.extrinsics:  # only fixed cameras have a constant camera-to-base transform
-                sample[EXTRINSICS] = self.extrinsics
+        if self.extrinsics:  # only fixed cameras have a constant camera-to-base transform
+            sample[EXTRINSICS] = self.extrinsics
         return sample
 
 
 def collate_windows(samples: Sequence[dict[str, Any]], codec: ActionCodec) -> dict[str, Any]:
     """Stack samples into a batch and normalize proprio and actions (the batch contract of cage.constants).
 
-    The reference pose of each sample is its proprio pose at the last observation step; in the relative
-    representation proprio and actions are both expressed relative to it, as in the official code.
+    The reference pose of each sample is its proprio pose at the last observation step (in the frame the
+    poses are served in); in the relative representation proprio and actions are both expressed relative
+    to it, as in the official code.
 
     Args:
         samples: windows whose ``IMAGES`` are already cropped to S.
@@ -146,7 +159,8 @@ def collate_windows(samples: Sequence[dict[str, Any]], codec: ActionCodec) -> di
     Returns:
         ``IMAGES`` camera -> uint8 (B, T_o, 3, S, S), ``PROPRIO`` (B, T_o, 10), ``ACTION`` (B, T_a, 10),
         ``ACTION_IS_PAD`` (B, T_a), ``REFERENCE_POSE`` (B, 4, 4), ``EPISODE_INDEX`` / ``FRAME_INDEX`` (B,)
-        and, for depth cameras, ``DEPTH`` (B, T_o, H, W), ``INTRINSICS`` (B, 3, 3), ``EXTRINSICS`` (B, 4, 4).
+        and, for depth cameras, ``DEPTH`` (B, T_o, H, W), ``INTRINSICS`` (B, 3, 3), ``EXTRINSICS`` (B, 4, 4)
+        (the last also for the action frame).
     """
     first = samples[0]
     proprio = torch.stack([s[PROPRIO] for s in samples])  # (B, T_o, 10)

@@ -1,13 +1,16 @@
-"""Building blocks of the policies: encoders, the causal perceiver, attention and the 1-D UNets."""
+"""Building blocks of the policies: encoders, token compression, attention and the 1-D UNets."""
 
 from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
 from cage.nn.attention import TransformerBlock
-from cage.nn.embeddings import DiffusionStepEmbedding, timestep_embedding
-from cage.nn.perceiver import CausalObservationPerceiver
-from cage.nn.unet1d import AttnUnet1D
+from cage.nn.detr import ReadoutTransformer
+from cage.nn.embeddings import DiffusionStepEmbedding, sinusoidal_position_encoding_3d, timestep_embedding
+from cage.nn.perceiver import CausalObservationPerceiver, TokenAverage
+from cage.nn.points import PointCloudEncoder, PointTokens, backproject_depth
+from cage.nn.resnet import ResNetEncoder, SpatialSoftmax, resnet_trunk
+from cage.nn.unet1d import AttnUnet1D, ConditionalUnet1D
 
 if TYPE_CHECKING:
     from cage.nn.dinov2 import DINOv2Encoder
@@ -15,9 +18,19 @@ if TYPE_CHECKING:
 __all__ = [
     "AttnUnet1D",
     "CausalObservationPerceiver",
+    "ConditionalUnet1D",
     "DINOv2Encoder",
     "DiffusionStepEmbedding",
+    "PointCloudEncoder",
+    "PointTokens",
+    "ReadoutTransformer",
+    "ResNetEncoder",
+    "SpatialSoftmax",
+    "TokenAverage",
     "TransformerBlock",
+    "backproject_depth",
+    "resnet_trunk",
+    "sinusoidal_position_encoding_3d",
     "timestep_embedding",
 ]
 

@@ -81,3 +81,18 @@ class CausalObservationPerceiver(nn.Module):
         for block in self.self_blocks:
             latents = block(latents, self_mask=causal)
         return latents
+
+
+class TokenAverage(nn.Module):
+    """The perceiver ablated (paper, ablation table, "- Causal Obs. Perceiver"): each frame's mean token.
+
+    (B, N_cam, T, L, D) -> (B, N_cam * T, D): one token per camera and observation step, the mean over its
+    L patch tokens (for a one-token-per-frame encoder, e.g. `ResNetEncoder`, the identity). No parameters,
+    no mixing across cameras or time: that is what the causal perceiver adds.
+    """
+
+    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
+        """(B, N_cam, T, L, D) -> (B, N_cam * T, D), ordered (camera, step)."""
+        if tokens.dim() != 5:
+            raise ValueError(f"tokens must be (B, N_cam, T, L, D), got shape {tuple(tokens.shape)}")
+        return rearrange(tokens.mean(dim=3), "b n t d -> b (n t) d")

@@ -1,9 +1,14 @@
-"""Attn-UNet noise predictor of CAGE (paper, Sec. "Diffusion Action Head with Attention").
+"""The noise predictors: CAGE's Attn-UNet and Diffusion Policy's FiLM ConditionalUnet1D.
 
-The diffusion step k conditions every ResNet block through FiLM; the observation latents condition the
-network only through cross-attention. Structure, widths and initialization follow the official code
-(`model/diffusion/conditional_unet1d.py: ConditionalAttnUnet1D`, `model/diffusion/blocks.py`) so the
-parameter count matches exactly (88,557,834 at the paper configuration with 10-D actions).
+- `AttnUnet1D` (paper, Sec. "Diffusion Action Head with Attention"): the diffusion step k conditions every
+  ResNet block through FiLM; the observation tokens condition the network only through cross-attention.
+  Structure, widths and initialization follow the official code (`model/diffusion/conditional_unet1d.py:
+  ConditionalAttnUnet1D`, `model/diffusion/blocks.py`): 88,557,834 parameters at the paper configuration.
+- `ConditionalUnet1D` (Chi et al., Diffusion Policy, `model/diffusion/conditional_unet1d.py`): the step
+  embedding concatenated with the flattened observation condition drives FiLM in every block; no
+  attention. 92,355,466 parameters at the configuration of CAGE's DP baseline (global condition 2048).
+
+Both are built from the levels of `cage.nn.unet_blocks` and take ``(sample, timestep, cond)``.
 """
 
 from __future__ import annotations
@@ -12,157 +17,21 @@ import math
 from collections.abc import Sequence
 
 import torch
-import torch.nn.functional as F
 from einops import rearrange
 from torch import nn
 
 from cage.nn.attention import TransformerBlock
 from cage.nn.embeddings import DiffusionStepEmbedding
-
-
-class ResNetBlock1D(nn.Module):
-    """Norm-first residual block: GN -> Mish -> Conv -> GN -> FiLM -> Mish -> Dropout -> Conv, + residual.
-
-    FiLM is ``x * (1 + scale) + shift`` with (scale, shift) = Linear(Mish(step embedding)).
-
-    Args:
-        in_channels: Input channels.
-        out_channels: Output channels; a 1x1 conv matches the residual when they differ.
-        step_embed_dim: Width of the diffusion-step embedding.
-        kernel_size: Odd convolution kernel size.
-        num_groups: GroupNorm groups.
-        dropout: Dropout before the second convolution.
-    """
-
-    def __init__(
-        self,
-        in_channels: int,
-        out_channels: int,
-        step_embed_dim: int,
-        kernel_size: int = 3,
-        num_groups: int = 8,
-        dropout: float = 0.0,
-    ):
-        super().__init__()
-        self.act = nn.Mish()
-        self.norm1 = nn.GroupNorm(num_groups, in_channels)
-        self.conv1 = nn.Conv1d(in_channels, out_channels, kernel_size, padding=kernel_size // 2)
-        self.norm2 = nn.GroupNorm(num_groups, out_channels)
-        self.film = nn.Linear(step_embed_dim, 2 * out_channels)
-        self.dropout = nn.Dropout(dropout)
-        self.conv2 = nn.Conv1d(out_channels, out_channels, kernel_size, padding=kernel_size // 2)
-        self.residual = (
-            nn.Conv1d(in_channels, out_channels, 1) if in_channels != out_channels else nn.Identity()
-        )
-
-    def forward(self, x: torch.Tensor, step_embedding: torch.Tensor) -> torch.Tensor:
-        """(B, C_in, L), (B, E) -> (B, C_out, L)."""
-        h = self.conv1(self.act(self.norm1(x)))
-        scale, shift = rearrange(self.film(self.act(step_embedding)), "b c -> b c 1").chunk(2, dim=1)
-        h = self.norm2(h) * (1 + scale) + shift
-        h = self.conv2(self.dropout(self.act(h)))
-        return h + self.residual(x)
-
-
-def _attend(block: TransformerBlock, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-    """Run a `TransformerBlock` over the channels-last tokens of (B, C, L) features."""
-    tokens = block(rearrange(x, "b c l -> b l c"), cond=cond)
-    return rearrange(tokens, "b l c -> b c l")
-
-
-class UNetLevel1D(nn.Module):
-    """One level of the down or up path: ``num_layers`` x (ResNet [+ attention]), then an optional resample.
-
-    Args:
-        in_channels: Channels entering the first ResNet (skip channels included on the up path).
-        out_channels: Channels of every later layer.
-        step_embed_dim: Width of the diffusion-step embedding.
-        cond_dim: Width of the condition tokens (used when ``add_attention``).
-        num_layers: ResNet blocks (each followed by an attention block when ``add_attention``).
-        add_attention: Whether to add self- + cross-attention after every ResNet.
-        resample: ``"down"`` (Conv1d k3 s2 p1), ``"up"`` (ConvTranspose1d k4 s2 p1) or None.
-        kernel_size, num_groups, num_heads, dropout: As in `AttnUnet1D`.
-    """
-
-    def __init__(
-        self,
-        in_channels: int,
-        out_channels: int,
-        step_embed_dim: int,
-        cond_dim: int,
-        num_layers: int,
-        add_attention: bool,
-        resample: str | None,
-        kernel_size: int,
-        num_groups: int,
-        num_heads: int,
-        dropout: float,
-    ):
-        super().__init__()
-        if resample not in ("down", "up", None):
-            raise ValueError(f"resample must be 'down', 'up' or None, got {resample=}")
-        self.resnets = nn.ModuleList(
-            ResNetBlock1D(
-                in_channels if i == 0 else out_channels,
-                out_channels,
-                step_embed_dim,
-                kernel_size,
-                num_groups,
-                dropout,
-            )
-            for i in range(num_layers)
-        )
-        self.attentions = nn.ModuleList(
-            TransformerBlock(out_channels, num_heads, cross_attention_dim=cond_dim, dropout=dropout)
-            for _ in range(num_layers if add_attention else 0)
-        )
-        self.resample = nn.Identity()
-        if resample == "down":
-            self.resample = nn.Conv1d(out_channels, out_channels, 3, stride=2, padding=1)
-        elif resample == "up":
-            self.resample = nn.ConvTranspose1d(out_channels, out_channels, 4, stride=2, padding=1)
-
-    def forward(
-        self, x: torch.Tensor, step_embedding: torch.Tensor, cond: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """(B, C_in, L) -> (resampled (B, C_out, L'), features before resampling (B, C_out, L))."""
-        for i, resnet in enumerate(self.resnets):
-            x = resnet(x, step_embedding)
-            if self.attentions:
-                x = _attend(self.attentions[i], x, cond)
-        return self.resample(x), x
-
-
-class MidBlock1D(nn.Module):
-    """ResNet, then ``num_layers`` x (attention, ResNet), at the bottleneck width."""
-
-    def __init__(
-        self,
-        channels: int,
-        step_embed_dim: int,
-        cond_dim: int,
-        num_layers: int,
-        kernel_size: int,
-        num_groups: int,
-        num_heads: int,
-        dropout: float,
-    ):
-        super().__init__()
-        self.resnets = nn.ModuleList(
-            ResNetBlock1D(channels, channels, step_embed_dim, kernel_size, num_groups, dropout)
-            for _ in range(num_layers + 1)
-        )
-        self.attentions = nn.ModuleList(
-            TransformerBlock(channels, num_heads, cross_attention_dim=cond_dim, dropout=dropout)
-            for _ in range(num_layers)
-        )
-
-    def forward(self, x: torch.Tensor, step_embedding: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        """(B, C, L) -> (B, C, L)."""
-        x = self.resnets[0](x, step_embedding)
-        for attention, resnet in zip(self.attentions, self.resnets[1:], strict=True):
-            x = resnet(_attend(attention, x, cond), step_embedding)
-        return x
+from cage.nn.unet_blocks import (
+    ConditionalResidualBlock1D,
+    Conv1dBlock,
+    MidBlock1D,
+    ResNetBlock1D,
+    UNetLevel1D,
+    batch_timesteps,
+    check_unet_arguments,
+    pad_length,
+)
 
 
 class AttnUnet1D(nn.Module):
@@ -199,60 +68,55 @@ class AttnUnet1D(nn.Module):
     ):
         super().__init__()
         down_dims = tuple(down_dims)
-        positive = dict(
+        check_unet_arguments(
+            down_dims,
+            kernel_size,
+            num_groups,
+            num_heads,
             input_dim=input_dim,
             cond_dim=cond_dim,
             layers_per_block=layers_per_block,
-            num_groups=num_groups,
-            num_heads=num_heads,
             step_embed_dim=step_embed_dim,
         )
-        for name, value in positive.items():
-            if value <= 0:
-                raise ValueError(f"{name} must be positive, got {name}={value}")
-        if not down_dims or any(d <= 0 or d % num_groups or d % num_heads for d in down_dims):
-            raise ValueError(
-                f"down_dims must be non-empty, positive multiples of {num_groups=} and {num_heads=}, "
-                f"got {down_dims=}"
-            )
-        if kernel_size <= 0 or kernel_size % 2 == 0:
-            raise ValueError(f"kernel_size must be odd so convolutions keep the length, got {kernel_size=}")
         if not 0.0 <= dropout < 1.0:
             raise ValueError(f"dropout must be in [0, 1), got {dropout=}")
         self.down_dims = down_dims
         num_levels = len(down_dims)
         # The length is halved once per level but the last.
         self.length_multiple = 2 ** (num_levels - 1)
-        blocks = dict(
-            step_embed_dim=step_embed_dim,
-            cond_dim=cond_dim,
-            num_layers=layers_per_block,
-            kernel_size=kernel_size,
-            num_groups=num_groups,
-            num_heads=num_heads,
-            dropout=dropout,
-        )
+
+        def level(dim_in: int, dim_out: int, attention: bool, resample: str | None) -> UNetLevel1D:
+            resnets = [
+                ResNetBlock1D(
+                    dim_in if i == 0 else dim_out, dim_out, step_embed_dim, kernel_size, num_groups, dropout
+                )
+                for i in range(layers_per_block)
+            ]
+            attentions = [
+                TransformerBlock(dim_out, num_heads, cross_attention_dim=cond_dim, dropout=dropout)
+                for _ in range(layers_per_block if attention else 0)
+            ]
+            return UNetLevel1D(resnets, attentions, resample)
 
         self.step_embedding = DiffusionStepEmbedding(step_embed_dim, 4 * step_embed_dim)
         self.cond_norm = nn.LayerNorm(cond_dim)
         self.conv_in = nn.Conv1d(input_dim, down_dims[0], kernel_size, padding=kernel_size // 2)
 
         level_dims = list(zip((down_dims[0], *down_dims[:-1]), down_dims, strict=True))  # (in, out)
-        self.down_blocks = nn.ModuleList()
-        for i, (dim_in, dim_out) in enumerate(level_dims):
-            last = i == num_levels - 1
-            resample = None if last else "down"
-            self.down_blocks.append(
-                UNetLevel1D(dim_in, dim_out, add_attention=not last, resample=resample, **blocks)
+        self.down_blocks = nn.ModuleList(
+            level(
+                dim_in, dim_out, attention=i < num_levels - 1, resample="down" if i < num_levels - 1 else None
             )
-        self.mid_block = MidBlock1D(down_dims[-1], **{**blocks, "num_layers": 1})
-        self.up_blocks = nn.ModuleList()
-        for i, (dim_out, dim_in) in enumerate(reversed(level_dims)):
-            # Input = previous output (dim_in channels) concatenated with the skip (dim_in channels).
-            resample = None if i == num_levels - 1 else "up"
-            self.up_blocks.append(
-                UNetLevel1D(2 * dim_in, dim_out, add_attention=i > 0, resample=resample, **blocks)
-            )
+            for i, (dim_in, dim_out) in enumerate(level_dims)
+        )
+        self.mid_block = MidBlock1D(
+            down_dims[-1], step_embed_dim, cond_dim, 1, kernel_size, num_groups, num_heads, dropout
+        )
+        # Input = previous output (dim_in channels) concatenated with the skip (dim_in channels).
+        self.up_blocks = nn.ModuleList(
+            level(2 * dim_in, dim_out, attention=i > 0, resample="up" if i < num_levels - 1 else None)
+            for i, (dim_out, dim_in) in enumerate(reversed(level_dims))
+        )
         self.conv_out = nn.Sequential(
             nn.GroupNorm(num_groups, down_dims[0]),
             nn.Mish(),
@@ -310,22 +174,14 @@ class AttnUnet1D(nn.Module):
         batch, length, _ = sample.shape
 
         # 1. Diffusion step -> (B, E).
-        timesteps = torch.as_tensor(timestep, device=sample.device)
-        if timesteps.dim() == 0:
-            timesteps = timesteps.expand(batch)
-        if timesteps.shape != (batch,):
-            raise ValueError(f"timestep must be a scalar or ({batch},), got shape {tuple(timesteps.shape)}")
+        timesteps = batch_timesteps(timestep, batch, sample.device)
         step_embedding = self.step_embedding(timesteps).to(sample.dtype)
 
         # 2. Condition tokens, normalized once for every cross-attention.
         cond = self.cond_norm(cond)
 
-        # 3. Pad the length to a multiple of 2**(levels-1), repeating the last element. Deviation from the
-        #    official code, which only works when L is such a multiple (L = 4 + 20 = 24 there).
-        x = rearrange(sample, "b l d -> b d l")
-        padding = -length % self.length_multiple
-        if padding:
-            x = F.pad(x, (0, padding), mode="replicate")
+        # 3. Pad the length to a multiple of 2**(levels-1), repeating the last element.
+        x = pad_length(rearrange(sample, "b l d -> b d l"), self.length_multiple)
         x = self.conv_in(x)  # (b, c0, l)
 
         # 4. Down path (keeping each level's pre-downsampling output), mid block, up path.
@@ -338,5 +194,124 @@ class AttnUnet1D(nn.Module):
             x, _ = block(torch.cat([x, skips.pop()], dim=1), step_embedding, cond)
 
         # 5. Output head, back to (B, L, input_dim) without the padding.
+        x = self.conv_out(x)
+        return rearrange(x[..., :length], "b d l -> b l d")
+
+
+class ConditionalUnet1D(nn.Module):
+    """Diffusion Policy's CNN noise predictor: FiLM on (step embedding ++ flattened observation condition).
+
+    Down path: one level per entry of ``down_dims`` (the first maps ``input_dim`` channels straight to
+    ``down_dims[0]``, there is no input conv), each halving the length but the last. Mid: one level at the
+    bottleneck width. Up path: ``len(down_dims) - 1`` levels, each doubling the length, fed with the skip of
+    the matching down level; as in DP, the skip of the first down level is not used. Output: Conv block +
+    1x1 conv. PyTorch's default initialization, as in DP.
+
+    Args:
+        input_dim: Channels of a sequence element (10: xyz + rot6d + width).
+        global_cond_dim: Width G of the flattened observation condition.
+        down_dims: Channels per level (DP: 256-512-1024; RISE: 256-512).
+        layers_per_block: Residual blocks per level (2 in DP, mid block included).
+        kernel_size: Odd kernel size of the convolutions (5 in the DP and RISE configs).
+        num_groups: GroupNorm groups; must divide every entry of ``down_dims``.
+        step_embed_dim: Width of the sinusoidal step embedding (DP image configs: 128; RISE: 256); its
+            Mish MLP is 4x wider.
+        film_scale: FiLM with a scale as well as a shift (DP's ``cond_predict_scale``).
+    """
+
+    def __init__(
+        self,
+        input_dim: int = 10,
+        global_cond_dim: int = 2048,
+        down_dims: Sequence[int] = (256, 512, 1024),
+        layers_per_block: int = 2,
+        kernel_size: int = 5,
+        num_groups: int = 8,
+        step_embed_dim: int = 128,
+        film_scale: bool = True,
+    ):
+        super().__init__()
+        down_dims = tuple(down_dims)
+        check_unet_arguments(
+            down_dims,
+            kernel_size,
+            num_groups,
+            input_dim=input_dim,
+            global_cond_dim=global_cond_dim,
+            layers_per_block=layers_per_block,
+            step_embed_dim=step_embed_dim,
+        )
+        self.down_dims, self.global_cond_dim = down_dims, global_cond_dim
+        num_levels = len(down_dims)
+        self.length_multiple = 2 ** (num_levels - 1)
+        cond_dim = step_embed_dim + global_cond_dim
+
+        def level(dim_in: int, dim_out: int, resample: str | None) -> UNetLevel1D:
+            resnets = [
+                ConditionalResidualBlock1D(
+                    dim_in if i == 0 else dim_out, dim_out, cond_dim, kernel_size, num_groups, film_scale
+                )
+                for i in range(layers_per_block)
+            ]
+            return UNetLevel1D(resnets, resample=resample)
+
+        self.step_embedding = DiffusionStepEmbedding(step_embed_dim, 4 * step_embed_dim, activation="mish")
+        level_dims = list(zip((input_dim, *down_dims[:-1]), down_dims, strict=True))  # (in, out)
+        self.down_blocks = nn.ModuleList(
+            level(dim_in, dim_out, "down" if i < num_levels - 1 else None)
+            for i, (dim_in, dim_out) in enumerate(level_dims)
+        )
+        self.mid_block = level(down_dims[-1], down_dims[-1], None)
+        self.up_blocks = nn.ModuleList(
+            level(2 * dim_out, dim_in, "up") for dim_in, dim_out in reversed(level_dims[1:])
+        )
+        self.conv_out = nn.Sequential(
+            Conv1dBlock(down_dims[0], down_dims[0], kernel_size, num_groups),
+            nn.Conv1d(down_dims[0], input_dim, 1),
+        )
+
+    def forward(
+        self, sample: torch.Tensor, timestep: torch.Tensor | int | float, cond: torch.Tensor
+    ) -> torch.Tensor:
+        """Predict the noise of a noisy sequence.
+
+        Args:
+            sample: (B, L, input_dim) noisy sequence.
+            timestep: Diffusion step k: a number, a 0-d tensor or (B,) tensor (long or float).
+            cond: (B, G) global condition, or (B, M, D) tokens that are flattened to G = M * D.
+
+        Returns:
+            (B, L, input_dim)
+        """
+        if sample.dim() != 3 or cond.dim() < 2 or cond.shape[0] != sample.shape[0]:
+            raise ValueError(
+                f"sample must be (B, L, D) and cond (B, G) or (B, M, D) with the same B, "
+                f"got {tuple(sample.shape)} and {tuple(cond.shape)}"
+            )
+        global_cond = rearrange(cond, "b ... -> b (...)")  # (B, G)
+        if global_cond.shape[1] != self.global_cond_dim:
+            raise ValueError(
+                f"cond flattens to {global_cond.shape[1]} features, expected {self.global_cond_dim=}"
+            )
+        batch, length, _ = sample.shape
+
+        # 1. FiLM condition: step embedding ++ observation features -> (B, E + G).
+        timesteps = batch_timesteps(timestep, batch, sample.device)
+        step_embedding = self.step_embedding(timesteps).to(sample.dtype)
+        film_cond = torch.cat([step_embedding, global_cond.to(sample.dtype)], dim=-1)
+
+        # 2. Pad the length to a multiple of 2**(levels-1), repeating the last element.
+        x = pad_length(rearrange(sample, "b l d -> b d l"), self.length_multiple)
+
+        # 3. Down path, mid level, up path (which pops the skips from the bottom up).
+        skips = []
+        for block in self.down_blocks:
+            x, skip = block(x, film_cond)
+            skips.append(skip)
+        x, _ = self.mid_block(x, film_cond)
+        for block in self.up_blocks:
+            x, _ = block(torch.cat([x, skips.pop()], dim=1), film_cond)
+
+        # 4. Output head, back to (B, L, input_dim) without the padding.
         x = self.conv_out(x)
         return rearrange(x[..., :length], "b d l -> b l d")

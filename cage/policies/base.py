@@ -24,8 +24,8 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from cage import constants as K
-from cage.data.actions import ActionCodec, pose10_to_matrix
-from cage.data.augment import eval_transform
+from cage.data.actions import ActionCodec, change_frame, invert_pose, pose10_to_matrix
+from cage.data.observation import camera_extrinsics, observation_batch
 from cage.data.spec import DataSpec
 from cage.utils import atomic_directory
 
@@ -176,24 +176,37 @@ class DiffusionPolicy(pl.LightningModule):
         Args:
             obs: ``IMAGES``: camera -> uint8 (B, T_o, H, W, 3) raw RGB frames (any size; resized and
                 centre-cropped here exactly as in validation); ``PROPRIO``: (B, T_o, 10) absolute TCP
-                poses (xyz, rot6d, width) in the robot frame, the last one being the current state.
+                poses (xyz, rot6d, width) in the robot frame, the last one being the current state (a
+                policy that reads no proprioception and predicts absolute poses does without); for the
+                ``data_spec.depth_cameras``: ``DEPTH`` camera -> (B, T_o, H, W) metres at full resolution
+                and ``INTRINSICS`` camera -> (B, 3, 3); optionally ``EXTRINSICS`` camera -> (B, 4, 4)
+                camera-to-base, which overrides the training data's calibration of ``data_spec.action_frame``.
 
         Returns:
             (B, T_a, 10) absolute target poses (xyz, rot6d, width) in the robot frame.
         """
-        proprio = torch.as_tensor(obs[K.PROPRIO], dtype=torch.float32, device=self.device)
-        missing = set(self.cameras) - set(obs[K.IMAGES])
-        if missing:
-            raise KeyError(f"predict_action: observation lacks cameras {sorted(missing)}")
-        images = {}
-        for camera in self.cameras:
-            frames = torch.as_tensor(obs[K.IMAGES][camera])  # (B, T_o, H, W, 3)
-            b, t = frames.shape[:2]
-            crops = eval_transform(frames.flatten(0, 1), self.image_size, self.resize_size)
-            images[camera] = crops.reshape(b, t, *crops.shape[1:]).to(self.device)  # (B, T_o, 3, S, S)
-        reference, _ = pose10_to_matrix(proprio[:, -1])
-        batch = {K.IMAGES: images, K.PROPRIO: self.action_codec.encode(proprio, reference)}
-        return self.action_codec.decode(self.sample_actions(batch).float(), reference)
+        spec = self.data_spec
+        batch = observation_batch(obs, spec, self.device)
+        camera_to_base = self._camera_to_base(obs)  # None: poses in the robot frame
+        reference = None
+        if K.PROPRIO in obs:
+            proprio = torch.as_tensor(obs[K.PROPRIO], dtype=torch.float32, device=self.device)
+            if camera_to_base is not None:
+                proprio = change_frame(invert_pose(camera_to_base), proprio)
+            reference, _ = pose10_to_matrix(proprio[:, -1])
+            batch[K.PROPRIO] = self.action_codec.encode(proprio, reference)
+        elif spec.proprio or self.action_codec.representation == "relative":
+            raise KeyError("predict_action: observation lacks 'proprio' (the TCP poses this policy needs)")
+        actions = self.action_codec.decode(self.sample_actions(batch).float(), reference)
+        return actions if camera_to_base is None else change_frame(camera_to_base, actions)
+
+    def _camera_to_base(self, source: dict[str, Any]) -> torch.Tensor | None:
+        """Extrinsics (B, 4, 4) or (4, 4) of ``data_spec.action_frame``; None for robot-frame poses.
+
+        From ``source`` (a batch or an observation) when it has them, else the training data's manifest.
+        """
+        frame = self.data_spec.action_frame
+        return None if frame is None else camera_extrinsics(source, self.data_manifest, frame, self.device)
 
     # ----------------------------------------------------------------------------------------------
     # Lightning
@@ -233,13 +246,18 @@ class DiffusionPolicy(pl.LightningModule):
             self.log(f"test/{name}", value, sync_dist=True, batch_size=batch[K.ACTION].shape[0])
 
     def predict_step(self, batch: dict[str, Any], batch_idx: int) -> torch.Tensor:
-        return self.action_codec.decode(self.sample_actions(batch).float(), batch[K.REFERENCE_POSE])
+        return self._decode_to_robot_frame(self.sample_actions(batch), batch)
+
+    def _decode_to_robot_frame(self, normalized: torch.Tensor, batch: dict[str, Any]) -> torch.Tensor:
+        """Normalized (B, T, 10) poses of a data-module batch -> absolute robot-frame poses (B, T, 10)."""
+        poses = self.action_codec.decode(normalized.float(), batch[K.REFERENCE_POSE])
+        camera_to_base = self._camera_to_base(batch)
+        return poses if camera_to_base is None else change_frame(camera_to_base, poses)
 
     def action_errors(self, sampled: torch.Tensor, batch: dict[str, Any]) -> dict[str, torch.Tensor]:
         """Errors of sampled actions against the demonstration, in the robot frame (metres, degrees)."""
-        reference = batch[K.REFERENCE_POSE]
-        predicted = self.action_codec.decode(sampled.float(), reference)
-        target = self.action_codec.decode(batch[K.ACTION].float(), reference)
+        predicted = self._decode_to_robot_frame(sampled, batch)
+        target = self._decode_to_robot_frame(batch[K.ACTION], batch)
         pose_p, width_p = pose10_to_matrix(predicted)
         pose_t, width_t = pose10_to_matrix(target)
         relative = pose_p[..., :3, :3].transpose(-1, -2) @ pose_t[..., :3, :3]

@@ -3,19 +3,45 @@
 Xia et al., "CAGE: Causal Attention Enables Data-Efficient Generalizable Robotic Manipulation".
 Defaults are the paper's configuration (Appendix, "Implementation Details"; official configs
 `cage-real.yaml` + `model/attn_unet.yaml`): 115,339,530 trainable parameters.
+
+Each box of the paper's figure has one argument that picks its contents, so that the ablations of the
+paper's ablation table are configs (`experiments/ablations/`), not copies of this file:
+
+- ``encoder``: "dinov2" (frozen DINOv2 + LoRA, 256 tokens per frame) or "resnet" (a ResNet with GroupNorm
+  and spatial softmax, trained from scratch: one token per frame, as Diffusion Policy's encoder);
+- ``compressor``: "causal_perceiver" (N_cam x T_o x L tokens -> T_o latents) or "average" (each frame's
+  mean token: N_cam x T_o tokens);
+- ``denoiser``: "attn_unet" (FiLM for the step, cross-attention to the tokens) or "film_unet" (Diffusion
+  Policy's ConditionalUnet1D, FiLM on the step and the flattened tokens).
+
+Whatever the pieces, the proprioception prefix and T_o stay CAGE's (the paper's footnote to the table).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import torch
 from torch import nn
 
 from cage import constants as K
-from cage.nn import AttnUnet1D, CausalObservationPerceiver, DINOv2Encoder, timestep_embedding
+from cage.nn import (
+    AttnUnet1D,
+    CausalObservationPerceiver,
+    ConditionalUnet1D,
+    DINOv2Encoder,
+    ResNetEncoder,
+    TokenAverage,
+    timestep_embedding,
+)
+from cage.nn.resnet import ResNetName
 from cage.policies.base import DiffusionPolicy
+
+# The contents of each box of the figure.
+Encoder = Literal["dinov2", "resnet"]
+Compressor = Literal["causal_perceiver", "average"]
+Denoiser = Literal["attn_unet", "film_unet"]
 
 
 class CAGE(DiffusionPolicy):
@@ -28,6 +54,10 @@ class CAGE(DiffusionPolicy):
         action_representation: "relative" (paper) or "absolute".
         image_size: encoder input side (224: 256 patch tokens with patch 14).
         resize_size: frames are resized to this before the crop (256).
+        encoder: image encoder box: "dinov2" (paper) or "resnet" (ablation "- DINOv2").
+        compressor: token compression box: "causal_perceiver" (paper) or "average" (ablation
+            "- Causal Obs. Perceiver").
+        denoiser: noise predictor box: "attn_unet" (paper) or "film_unet" (ablation "- Attn-UNet").
         backbone: DINOv2 weights by Hugging Face name or local folder (pretrained, frozen), or a
             size name "vits14" / "vitb14" / "vitl14" / "vitg14" for random weights (tests, presets).
         backbone_overrides: Dinov2Config fields over a size name (e.g. a tiny encoder for CPU).
@@ -35,14 +65,15 @@ class CAGE(DiffusionPolicy):
         lora_rank: LoRA rank on DINOv2's q/k/v projections (one adapter per camera).
         lora_alpha: LoRA alpha (rsLoRA scaling alpha / sqrt(rank)).
         lora_dropout: LoRA dropout.
+        resnet: ResNet of the "resnet" encoder ("resnet18" / "resnet34" / "resnet50"; DP in CAGE: 50).
         perceiver_layers: causal self-attention blocks after the cross-attention block.
         perceiver_heads: attention heads in the perceiver.
         perceiver_dropout: dropout in the perceiver's blocks.
-        unet_down_dims: channel widths of the Attn-UNet levels.
+        unet_down_dims: channel widths of the UNet levels.
         unet_layers_per_block: ResNet (+ attention) layers per UNet level.
-        unet_kernel_size: temporal convolution kernel of the UNet.
-        unet_heads: attention heads in the UNet.
-        unet_step_embed_dim: diffusion-step embedding size.
+        unet_kernel_size: temporal convolution kernel of the UNet (Attn-UNet: 3; DP's FiLM UNet: 5).
+        unet_heads: attention heads in the Attn-UNet.
+        unet_step_embed_dim: diffusion-step embedding size (Attn-UNet: 512; DP's FiLM UNet: 128).
         **kwargs: training and sampling options of `DiffusionPolicy` (lr, num_inference_steps, ...).
     """
 
@@ -54,12 +85,16 @@ class CAGE(DiffusionPolicy):
         action_representation: Literal["relative", "absolute"] = "relative",
         image_size: int = 224,
         resize_size: int = 256,
+        encoder: Encoder = "dinov2",
+        compressor: Compressor = "causal_perceiver",
+        denoiser: Denoiser = "attn_unet",
         backbone: str = "facebook/dinov2-large",
         backbone_overrides: dict[str, Any] | None = None,
         token_dim: int = 512,
         lora_rank: int = 16,
         lora_alpha: int = 16,
         lora_dropout: float = 0.1,
+        resnet: ResNetName = "resnet50",
         perceiver_layers: int = 4,
         perceiver_heads: int = 8,
         perceiver_dropout: float = 0.1,
@@ -80,16 +115,28 @@ class CAGE(DiffusionPolicy):
             **kwargs,
         )
         self.save_hyperparameters()
-        # 1. Image encoder: one frozen DINOv2 shared by the cameras, one LoRA adapter per camera.
-        self.encoder = DINOv2Encoder(
-            cameras=self.cameras,
-            backbone=backbone,
-            backbone_overrides=backbone_overrides,
-            out_dim=token_dim,
-            lora_rank=lora_rank,
-            lora_alpha=lora_alpha,
-            lora_dropout=lora_dropout,
-        )
+        for box, value, choices in (
+            ("encoder", encoder, Encoder),
+            ("compressor", compressor, Compressor),
+            ("denoiser", denoiser, Denoiser),
+        ):
+            if value not in get_args(choices):
+                raise ValueError(f"{box} must be one of {get_args(choices)}, got {box}={value!r}")
+        self.uses_dinov2 = encoder == "dinov2"
+        # 1. Image encoder: one frozen DINOv2 shared by the cameras with one LoRA adapter per camera
+        #    (B, N, T_o, 256, D); or one ResNet per camera, trained from scratch (B, N, T_o, 1, D).
+        if self.uses_dinov2:
+            self.encoder = DINOv2Encoder(
+                cameras=self.cameras,
+                backbone=backbone,
+                backbone_overrides=backbone_overrides,
+                out_dim=token_dim,
+                lora_rank=lora_rank,
+                lora_alpha=lora_alpha,
+                lora_dropout=lora_dropout,
+            )
+        else:
+            self.encoder = ResNetEncoder(self.cameras, resnet=resnet, out_dim=token_dim)
         # Learnable, initialised as in the official code: sinusoidal over time, zeros per camera.
         self.obs_time_embedding = nn.Parameter(
             timestep_embedding(torch.arange(obs_horizon), token_dim)[None, None, :, None, :]
@@ -97,30 +144,50 @@ class CAGE(DiffusionPolicy):
         self.camera_embedding = nn.Parameter(
             torch.zeros(1, len(self.cameras), 1, 1, token_dim)
         )  # (1, N, 1, 1, D)
-        # 2. Causal observation perceiver: N_cam x T_o x L tokens -> T_o tokens.
-        self.perceiver = CausalObservationPerceiver(
-            num_latents=obs_horizon,
-            dim=token_dim,
-            num_layers=perceiver_layers,
-            num_heads=perceiver_heads,
-            dropout=perceiver_dropout,
-        )
-        # 3. Attn-UNet: FiLM for the diffusion step, cross-attention to the perceiver tokens.
-        self.noise_predictor = AttnUnet1D(
-            input_dim=K.ACTION_DIM,
-            cond_dim=token_dim,
-            down_dims=unet_down_dims,
-            layers_per_block=unet_layers_per_block,
-            kernel_size=unet_kernel_size,
-            num_heads=unet_heads,
-            step_embed_dim=unet_step_embed_dim,
-        )
+        # 2. Compression: the causal observation perceiver, N_cam x T_o x L tokens -> T_o tokens; or the
+        #    mean of each frame's tokens, N_cam x T_o tokens.
+        if compressor == "causal_perceiver":
+            self.perceiver = CausalObservationPerceiver(
+                num_latents=obs_horizon,
+                dim=token_dim,
+                num_layers=perceiver_layers,
+                num_heads=perceiver_heads,
+                dropout=perceiver_dropout,
+            )
+            num_cond_tokens = obs_horizon
+        else:
+            self.perceiver = TokenAverage()
+            num_cond_tokens = len(self.cameras) * obs_horizon
+        # 3. Denoiser: the Attn-UNet (FiLM for the diffusion step, cross-attention to the tokens); or DP's
+        #    FiLM UNet on the step embedding and the flattened tokens.
+        if denoiser == "attn_unet":
+            self.noise_predictor = AttnUnet1D(
+                input_dim=K.ACTION_DIM,
+                cond_dim=token_dim,
+                down_dims=unet_down_dims,
+                layers_per_block=unet_layers_per_block,
+                kernel_size=unet_kernel_size,
+                num_heads=unet_heads,
+                step_embed_dim=unet_step_embed_dim,
+            )
+        else:
+            self.noise_predictor = ConditionalUnet1D(
+                input_dim=K.ACTION_DIM,
+                global_cond_dim=num_cond_tokens * token_dim,
+                down_dims=unet_down_dims,
+                layers_per_block=unet_layers_per_block,
+                kernel_size=unet_kernel_size,
+                step_embed_dim=unet_step_embed_dim,
+            )
 
     def encode_observations(self, batch: dict[str, Any]) -> torch.Tensor:
-        """Images (camera -> (B, T_o, 3, S, S) uint8) -> perceiver tokens (B, T_o, D)."""
+        """Images (camera -> (B, T_o, 3, S, S) uint8) -> condition tokens (B, M, D).
+
+        M = T_o with the causal perceiver, N_cam * T_o with the average.
+        """
         tokens = self.encoder(batch[K.IMAGES])  # (B, N, T_o, L, D)
         tokens = tokens + self.obs_time_embedding + self.camera_embedding
-        return self.perceiver(tokens)  # (B, T_o, D)
+        return self.perceiver(tokens)  # (B, M, D)
 
     def predict_noise(
         self, noisy_actions: torch.Tensor, timesteps: torch.Tensor, cond: torch.Tensor, batch: dict[str, Any]
@@ -135,10 +202,11 @@ class CAGE(DiffusionPolicy):
         return [p for p in self.encoder.parameters() if p.requires_grad]
 
     def referenced_state_keys(self) -> set[str]:
-        if not self.encoder.pretrained:
-            return set()  # random-init base (tests, presets): it must be saved to be reproduced
+        if not (self.uses_dinov2 and self.encoder.pretrained):
+            return set()  # random-init weights (tests, presets, ResNet): saved to be reproduced
         return {f"encoder.{name}" for name, p in self.encoder.named_parameters() if not p.requires_grad}
 
     def prepare_for_inference(self) -> None:
         """Merge each camera's LoRA into its own copy of the base (faster, more memory)."""
-        self.encoder.merge_adapters()
+        if self.uses_dinov2:
+            self.encoder.merge_adapters()

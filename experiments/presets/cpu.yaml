@@ -1,5 +1,9 @@
 # A small CAGE that trains on 2 CPU cores: same classes, random-init tiny DINOv2, narrow perceiver and UNet.
 # Compose after a task config:  --config experiments/transport.yaml --config experiments/presets/cpu.yaml
+# It also fits CAGE's ablations (compose it last, after experiments/ablations/*.yaml): keys of boxes an
+# ablation does not use are inert, and `resnet: resnet18` shrinks the "- DINOv2" encoder. Policies with
+# other arguments have their own presets (cpu_dp.yaml, cpu_rise_lite.yaml): a preset names the knobs
+# of one policy class, and jsonargparse rejects the keys another class does not have.
 trainer:
   accelerator: cpu
   devices: 1
@@ -23,6 +27,7 @@ model:
     token_dim: 128
     lora_rank: 8
     lora_alpha: 8
+    resnet: resnet18
     perceiver_layers: 2
     perceiver_heads: 4
     unet_down_dims: [64, 128, 256]

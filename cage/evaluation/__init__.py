@@ -1,0 +1,34 @@
+"""Closed-loop evaluation: rollouts in the simulator across generalization levels, and their report.
+
+- `evaluate`: a policy folder x a task x every level of a levels file -> ``results.json`` (stage-wise
+  success per level), CSV, plots, videos and the evaluation positions.
+- `TemporalEnsemble`: the ACT-style ensemble of overlapping action chunks (shared with the real-robot
+  runtime).
+- `generate_positions`: seeded, stratified initial object poses, the same for every policy.
+- `rollout` / `rollout_batch`: episodes of the closed loop (several in lockstep, batched inference).
+- `ObservationHistory`, `PostProcess`: the other loop pieces the real-robot runtime reuses.
+"""
+
+from cage.evaluation.artifacts import format_table
+from cage.evaluation.control import ObservationHistory, PostProcess
+from cage.evaluation.ensemble import TemporalEnsemble
+from cage.evaluation.positions import generate_positions, load_positions, positions_document
+from cage.evaluation.records import TrialRecord
+from cage.evaluation.report import evaluate, run_evaluation
+from cage.evaluation.rollout import RolloutConfig, rollout, rollout_batch
+
+__all__ = [
+    "ObservationHistory",
+    "PostProcess",
+    "RolloutConfig",
+    "TemporalEnsemble",
+    "TrialRecord",
+    "evaluate",
+    "format_table",
+    "generate_positions",
+    "load_positions",
+    "positions_document",
+    "rollout",
+    "rollout_batch",
+    "run_evaluation",
+]

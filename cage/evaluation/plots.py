@@ -1,0 +1,154 @@
+"""Figures of an evaluation: stage-wise success per level, and the map of evaluation positions.
+
+Built on matplotlib's object-oriented API with the Agg canvas, so nothing touches pyplot's global
+state or needs a display. Each function returns PNG bytes (the caller writes them atomically).
+"""
+
+from __future__ import annotations
+
+import io
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.patches import Circle, Rectangle
+
+STAGE_COLORS = ("#4c72b0", "#dd8452", "#55a868", "#c44e52", "#8172b3")
+
+
+def plot_results(results: Mapping[str, Any]) -> bytes:
+    """Grouped bars: levels on x, one bar per stage, the success rate with k/n on top.
+
+    Numeric task extras (e.g. balls in the bowl) get a second panel: the mean over all trials and
+    over the trials with a successful grasp (the paper's "# ball" and "# ball (g)").
+
+    Args:
+        results: the ``results.json`` document.
+    """
+    levels, stages = list(results["levels"]), list(results["stages"])
+    extras = _extra_metrics(results)
+    size = (max(6.0, 1.6 + 1.3 * len(levels)), 3.6 * (1 + bool(extras)))  # inches; room for title and legend
+    figure = Figure(figsize=size, layout="constrained")
+    FigureCanvasAgg(figure)
+    axes = figure.subplots(1 + bool(extras), 1, squeeze=False)[:, 0]
+
+    width = 0.8 / len(stages)
+    x = np.arange(len(levels))
+    for s, stage in enumerate(stages):
+        rates = [results["success_rate"][level][stage] for level in levels]
+        bars = axes[0].bar(
+            x + (s - (len(stages) - 1) / 2) * width, rates, width, label=stage, color=_color(s)
+        )
+        counts = [f"{results['levels'][level]['successes'][stage]}/{results['levels'][level]['trials']}"
+                  for level in levels]  # fmt: skip
+        axes[0].bar_label(bars, counts, fontsize=7, padding=1)
+    axes[0].set(
+        xticks=x, xticklabels=levels, ylim=(0, 1.25), yticks=np.linspace(0, 1, 6), ylabel="success rate",
+        title=f"{results['task']}: stage-wise success ({results['policy']['name']})",
+    )  # fmt: skip
+    # Above the k/n labels of full bars, inside the headroom of the axis.
+    axes[0].legend(ncols=len(stages), loc="upper center", fontsize=8, frameon=False)
+    axes[0].grid(axis="y", alpha=0.3)
+
+    if extras:
+        ax = axes[1]
+        for e, (label, values, _) in enumerate(extras):
+            offset = (e - (len(extras) - 1) / 2) * (0.8 / len(extras))
+            shown = [np.nan if v is None else v for v in values]
+            bars = ax.bar(x + offset, shown, 0.8 / len(extras), label=label, color=_color(e + len(stages)))
+            ax.bar_label(bars, ["-" if v is None else f"{v:.3g}" for v in values], fontsize=7, padding=1)
+        # Up to the known total (10 balls) when there is one; headroom for the legend either way.
+        top = max((t for _, _, t in extras if t), default=None) or ax.get_ylim()[1]
+        ax.set(xticks=x, xticklabels=levels, ylim=(0, 1.25 * top), ylabel="mean per trial")
+        ax.set_title("task completion")
+        ax.legend(ncols=len(extras), loc="upper center", fontsize=8, frameon=False)
+        ax.grid(axis="y", alpha=0.3)
+    return _png(figure)
+
+
+def plot_positions(document: Mapping[str, Any]) -> bytes:
+    """Top-down maps of the evaluation positions: regions, clearance circles, yaw ticks.
+
+    One object: a single map with every trial numbered (the paper's Fig. "Evaluation Initialization").
+    Several objects: one small map per trial, since layouts drawn over each other cannot be read.
+
+    Args:
+        document: a positions document (`cage.evaluation.positions.positions_document`).
+    """
+    objects, positions = list(document["regions"]), document["positions"]
+    title = f"{document['task']}: {document['n']} evaluation positions (seed {document['seed']})"
+    if len(objects) == 1:
+        figure = Figure(figsize=(7.0, 5.0), layout="constrained")
+        FigureCanvasAgg(figure)
+        ax = figure.subplots()
+        _draw_layout(ax, document, positions, labels=True)
+        ax.set(xlabel="x (m), robot base frame", ylabel="y (m)", title=title)
+        ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+        return _png(figure)
+    columns = min(5, len(positions))
+    rows = math.ceil(len(positions) / columns)
+    figure = Figure(figsize=(2.2 * columns, 2.4 * rows + 0.6), layout="constrained")
+    FigureCanvasAgg(figure)
+    axes = figure.subplots(rows, columns, squeeze=False, sharex=True, sharey=True).ravel()
+    for trial, ax in enumerate(axes):
+        if trial >= len(positions):
+            ax.set_axis_off()
+            continue
+        _draw_layout(ax, document, [positions[trial]], labels=False)
+        ax.set_title(f"trial {trial}", fontsize=8)
+        ax.tick_params(labelsize=6)
+    figure.suptitle(title, fontsize=10)
+    handles, labels = axes[0].get_legend_handles_labels()
+    figure.legend(handles, labels, loc="outside lower center", ncols=len(objects), fontsize=8, frameon=False)
+    return _png(figure)
+
+
+def _draw_layout(ax: Any, document: Mapping[str, Any], positions: list[dict], labels: bool) -> None:
+    """Regions (dashed), and per position a clearance circle and a yaw tick for every object."""
+    for o, name in enumerate(document["regions"]):
+        color = _color(o)
+        x_min, x_max, y_min, y_max = document["regions"][name]
+        ax.add_patch(Rectangle((x_min, y_min), x_max - x_min, y_max - y_min, fill=False, ls="--", ec=color))
+        radius = document["object_radius"][name]
+        for trial, position in enumerate(positions):
+            (x, y), yaw = position["objects"][name]["xy"], position["objects"][name]["yaw"]
+            ax.add_patch(Circle((x, y), radius, fill=not labels, fc=color, ec=color, alpha=0.5))
+            ax.plot([x, x + radius * math.cos(yaw)], [y, y + radius * math.sin(yaw)], color=color, lw=1)
+            if labels:
+                ax.annotate(str(trial), (x, y), ha="center", va="center", fontsize=7)
+        ax.plot([], [], "s", color=color, alpha=0.5, label=f"{name} (r = {radius * 100:.1f} cm)")
+    ax.set_aspect("equal")
+    ax.autoscale_view()
+    ax.grid(alpha=0.3)
+
+
+def _extra_metrics(results: Mapping[str, Any]) -> list[tuple[str, list[float | None], float | None]]:
+    """(legend label, value per level, y-axis top) for each numeric task extra.
+
+    A key ``<prefix>_total`` (e.g. ``balls_total`` beside ``balls_in_bowl``) is not plotted itself:
+    it sets the axis top of the metrics that share its prefix.
+    """
+    levels = list(results["levels"].values())
+    names = [n for n in (levels[0]["task_info_mean"] if levels else {}) if not n.endswith("_total")]
+    metrics = []
+    for name in names:
+        total_key = f"{name.split('_')[0]}_total"
+        top = max((lvl["task_info_mean"].get(total_key) or 0 for lvl in levels), default=0) or None
+        metrics.append((name, [lvl["task_info_mean"].get(name) for lvl in levels], top))
+        given = [lvl["task_info_mean_given_grasp"].get(name) for lvl in levels]
+        if any(g is not None for g in given):
+            metrics.append((f"{name} (grasped)", given, top))
+    return metrics
+
+
+def _color(index: int) -> str:
+    return STAGE_COLORS[index % len(STAGE_COLORS)]
+
+
+def _png(figure: Figure) -> bytes:
+    buffer = io.BytesIO()
+    figure.savefig(buffer, format="png", dpi=120)
+    return buffer.getvalue()

@@ -1,0 +1,32 @@
+"""Scripted experts, one per task, acting through `TabletopEnv.step` like a policy."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from cage.sim.env import TabletopEnv
+from cage.sim.experts.base import Rollout, ScriptedExpert, Waypoint, run_expert
+from cage.sim.experts.dumping import DumpingExpert
+from cage.sim.experts.transport import TransportExpert
+from cage.sim.tasks import sample_init
+
+EXPERTS: dict[str, type[ScriptedExpert]] = {"transport": TransportExpert, "dumping": DumpingExpert}
+
+
+def make_expert(env: TabletopEnv, rng: np.random.Generator) -> ScriptedExpert:
+    """The scripted expert of ``env``'s task."""
+    return EXPERTS[env.spec.name](env, rng)
+
+
+def seeded_rollout(env: TabletopEnv, seed: int) -> Rollout:
+    """The expert's rollout in ``env`` from the initial state and the variations drawn from ``seed``.
+
+    The same seed gives the same episode (for a given level and image size): ``numpy.random.default_rng
+    (seed)`` draws the initial state first (`cage.sim.sample_init`), then the expert's variations.
+    """
+    rng = np.random.default_rng(seed)
+    init = sample_init(env.spec, rng)
+    return run_expert(env, make_expert(env, rng), init)
+
+
+__all__ = ["EXPERTS", "Rollout", "ScriptedExpert", "Waypoint", "make_expert", "run_expert", "seeded_rollout"]

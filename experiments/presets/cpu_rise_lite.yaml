@@ -1,0 +1,27 @@
+# A small RISE-lite that trains on 2 CPU cores: same classes, a 64 x 64-point cloud, narrow point
+# encoder, 2-layer transformer and narrow FiLM UNet. The trainer and data keys are those of
+# presets/cpu.yaml. Compose after the method config:
+#   --config experiments/transport.yaml --config experiments/methods/rise_lite.yaml \
+#   --config experiments/presets/cpu_rise_lite.yaml
+trainer:
+  accelerator: cpu
+  devices: 1
+  precision: 32-true
+  max_epochs: 20
+  check_val_every_n_epoch: 5
+  log_every_n_steps: 5
+data:
+  batch_size: 16
+  num_workers: 1
+model:
+  init_args:
+    image_size: 64
+    resize_size: 64
+    point_channels: [32, 64, 128, 128]
+    token_dim: 128
+    transformer_heads: 4
+    encoder_layers: 2
+    ff_dim: 512
+    unet_down_dims: [64, 128]
+    unet_step_embed_dim: 64
+    warmup_steps: 50

@@ -1,0 +1,116 @@
+"""`evaluate` and `cage evaluate` against the real simulator (skipped while cage.sim lacks its API)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from cage.cli import main
+from cage.evaluation import evaluate, generate_positions
+from tests.test_policy_cage import tiny_cage
+
+try:
+    from cage.sim import TASKS, TabletopEnv, load_levels, task_spec  # noqa: F401  (the contract's API)
+
+    SIM_ERROR = None
+except ImportError as error:  # cage.sim is written in parallel; its API may not exist yet
+    SIM_ERROR = f"cage.sim does not provide the contract's API (docs/sim-contract.md) yet: {error}"
+
+needs_sim = pytest.mark.skipif(SIM_ERROR is not None, reason=SIM_ERROR or "")
+
+
+@pytest.fixture(scope="module")
+def policy_folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny CAGE (28-px crops of 32-px frames, so the simulator renders at 32 px)."""
+    folder = tmp_path_factory.mktemp("policy") / "tiny"
+    tiny_cage().save_pretrained(folder)
+    return folder
+
+
+@needs_sim
+def test_evaluate_in_the_simulator_writes_every_artifact(policy_folder: Path, tmp_path: Path) -> None:
+    levels = list(load_levels("default"))[:2]
+    results = evaluate(policy_folder, "transport", trials=2, out=tmp_path, max_steps=6, level_names=levels)
+    assert json.loads((tmp_path / "results.json").read_text()) == results
+    assert list(results["success_rate"]) == levels
+    assert results["stages"] == list(task_spec("transport").stages)
+    assert results["settings"]["image_size"] == 32 and results["settings"]["levels_file"] == "default"
+    for level in levels:
+        records = results["levels"][level]["records"]
+        assert len(records) == 2 and all(r["steps"] <= 6 for r in records)
+        assert set(records[0]["stages"]) == set(results["stages"])
+        assert (tmp_path / results["artifacts"]["videos"][level]).stat().st_size > 0
+    for name in ("results.csv", "results.png", "positions.json", "positions.png"):
+        assert (tmp_path / name).stat().st_size > 0, name
+
+
+@needs_sim
+def test_cli_runs_an_evaluation(policy_folder: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    level = next(iter(load_levels("default")))
+    main(["evaluate", "--ckpt", str(policy_folder), "--task", "transport", "--trials", "1",
+          "--max_steps", "4", "--level_names", f"[{level}]", "--video", "false",
+          "--out", str(tmp_path)])  # fmt: skip
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert list(results["levels"]) == [level] and not (tmp_path / "videos").exists()
+    assert level in capsys.readouterr().out  # the summary table
+
+
+@needs_sim
+def test_bad_task_or_level_is_one_clear_error_before_anything_runs(
+    policy_folder: Path, tmp_path: Path
+) -> None:
+    with pytest.raises(ValueError, match="unknown task 'chopping'.*transport"):
+        evaluate(policy_folder, "chopping", out=tmp_path)
+    with pytest.raises(ValueError, match=r"unknown level\(s\) \['L9'\]"):
+        evaluate(policy_folder, "transport", level_names=["L9"], out=tmp_path)
+    with pytest.raises((ValueError, FileNotFoundError), match="no_such_levels"):
+        evaluate(policy_folder, "transport", levels="no_such_levels", out=tmp_path)
+    assert not any(tmp_path.iterdir())
+
+
+@needs_sim
+@pytest.mark.parametrize("task", ["transport", "dumping"])
+def test_every_task_has_feasible_evaluation_positions(task: str) -> None:
+    spec = task_spec(task)
+    positions = generate_positions(spec, 15, seed=0)
+    assert all(set(p["objects"]) == set(spec.objects) for p in positions)
+
+
+def test_cli_help_lists_the_evaluation_options(capsys: pytest.CaptureFixture) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        main(["evaluate", "--help"])
+    assert exit_info.value.code == 0
+    text = capsys.readouterr().out
+    for option in ("--ckpt", "--task", "--levels", "--trials", "--out", "--inference_interval", "--video"):
+        assert option in text, option
+
+
+def test_a_simulator_without_the_contract_api_is_one_clear_error(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    try:
+        import cage.sim
+    except ImportError:  # no simulator at all: the same error, from the import
+        pass
+    else:
+        monkeypatch.delattr(cage.sim, "TabletopEnv", raising=False)
+    with pytest.raises(ImportError, match=r"cage\.sim"):
+        evaluate(tmp_path / "policy", "transport", out=tmp_path / "out")
+    assert not (tmp_path / "out").exists()
+
+
+@needs_sim
+@pytest.mark.parametrize("name", ["DP", "RISELite"])
+def test_the_baselines_run_in_the_simulator(name: str, tmp_path: Path) -> None:
+    """DP (RGB, T_o = 2) and RISE-lite (RGB-D point cloud, camera-frame actions) through one short trial."""
+    from cage.policies import DP, RISELite
+    from tests.test_policy_baselines import TINY_DP, TINY_RISE
+
+    policy = DP(**TINY_DP) if name == "DP" else RISELite(**TINY_RISE)
+    policy.save_pretrained(tmp_path / name)
+    results = evaluate(tmp_path / name, "transport", trials=1, max_steps=5, level_names=["L0"],
+                       video=False, out=tmp_path / "out")  # fmt: skip
+    record = results["levels"]["L0"]["records"][0]
+    assert results["policy"]["class"].endswith(name) and record["steps"] == 5 and record["predictions"] == 2

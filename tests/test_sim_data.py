@@ -1,0 +1,67 @@
+"""`cage data generate`: expert demonstrations from the simulator, written as shards that load back."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cage.cli import main
+from cage.data.shards import iter_episodes, resolve_shards
+from cage.data.sources.sim import generate
+from cage.sim.experts import transport as transport_expert
+
+SIZE = 32
+
+
+@pytest.fixture(scope="module")
+def sim_shards(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("sim") / "transport"
+    args = ["data", "generate", "--task", "transport", "--episodes", "2", "--out", str(out)]
+    assert main([*args, "--image_size", str(SIZE), "--seed", "5"]) == 0
+    return out
+
+
+def test_generated_shards_load_with_depth_and_calibration(sim_shards: Path) -> None:
+    shard_set = resolve_shards(sim_shards)
+    layout = shard_set.manifest["cameras"]
+    assert set(layout) == {"fixed", "in_hand"} and shard_set.manifest["fps"] == 10.0
+    assert layout["fixed"]["depth"] and layout["fixed"]["intrinsics"] and layout["fixed"]["extrinsics"]
+    episodes = [episode for _, episode in iter_episodes(shard_set)]
+    assert len(episodes) == 2
+    for episode in episodes:
+        frames = episode.num_frames
+        assert 40 < frames <= 150
+        assert episode.frames["fixed"].shape == episode.frames["in_hand"].shape == (frames, SIZE, SIZE, 3)
+        assert (
+            episode.depth["fixed"].shape == (frames, SIZE, SIZE) and episode.depth["fixed"].dtype == np.uint16
+        )
+        assert episode.intrinsics["fixed"].shape == (3, 3) and episode.extrinsics["fixed"].shape == (4, 4)
+        np.testing.assert_allclose(np.diff(episode.timestamps), 0.1)
+        assert episode.metadata["task"] == "transport" and episode.metadata["success"] is True
+        assert episode.metadata["stages"] == {"reach": True, "grasp": True, "drop": True}
+        # Commanded targets lead the measured TCP by a little, never by much.
+        gap = np.linalg.norm(episode.action[:, :3] - episode.proprio[:, :3], axis=1)
+        assert 0.0 < gap.max() < 0.06
+        assert episode.action[:, 9].min() < 0.02 < episode.action[:, 9].max(), "the gripper closes and opens"
+    assert [e.metadata["seed"] for e in episodes] == [5, 6]
+
+
+def test_parallel_workers_write_the_same_episodes(sim_shards: Path, tmp_path: Path) -> None:
+    manifest = generate(
+        "transport", episodes=2, out=str(tmp_path / "parallel"), workers=2, image_size=SIZE, seed=5
+    )
+    serial = [e for _, e in iter_episodes(resolve_shards(sim_shards))]
+    parallel = [e for _, e in iter_episodes(resolve_shards(Path(manifest).parent))]
+    for a, b in zip(serial, parallel, strict=True):
+        assert a.metadata == b.metadata
+        np.testing.assert_array_equal(a.action, b.action)
+        np.testing.assert_array_equal(a.proprio, b.proprio)
+
+
+def test_failed_expert_episodes_are_not_kept(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(transport_expert, "DROP_REGION", (0.45, 0.6, 0.12, 0.2))  # drops in the left half
+    with pytest.raises(RuntimeError, match="only 0 of 3 expert episodes succeeded"):
+        generate("transport", episodes=1, out=str(tmp_path / "none"), image_size=SIZE)
+    assert not (tmp_path / "none").exists(), "nothing half-written is left behind"

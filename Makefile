@@ -21,12 +21,17 @@ $(VENV)/.installed: pyproject.toml Makefile
 test: install
 	$(PY) -m pytest -q $(PYTEST_ARGS)
 
-# Until the simulator lands: a synthetic shard set and a few minutes of the CPU preset of CAGE on it.
+# The main job on the built-in simulated benchmark: 50 scripted Transport demonstrations, the CPU preset
+# of CAGE trained on them, closed-loop evaluation at L0, L1 (background, object, camera) and L2.
+DEMO_EPOCHS ?= 12
 demo: install
-	$(CAGE) data synthetic --out $(DEMO_DIR)/shards --episodes 24 --frames 40 --overwrite true
+	$(CAGE) data generate --task transport --episodes 50 --workers 2 --image_size 128 \
+		--out $(DEMO_DIR)/shards --overwrite true
 	$(CAGE) fit --config experiments/transport.yaml --config experiments/presets/cpu.yaml \
-		--data.shards $(DEMO_DIR)/shards --trainer.max_epochs 6 --trainer.check_val_every_n_epoch 3 \
+		--data.shards $(DEMO_DIR)/shards --trainer.max_epochs $(DEMO_EPOCHS) \
 		--trainer.default_root_dir $(DEMO_DIR)/runs
+	$(CAGE) evaluate --ckpt "$$(ls -td $(DEMO_DIR)/runs/*/*/policy | head -1)" --task transport \
+		--levels default --trials 15 --out $(DEMO_DIR)/evaluation
 
 # Inference latency of CAGE, DP and RISE-lite at full size on this machine, as ratios to DP (a few minutes
 # on 2 CPU cores); the table goes to benchmarks/results/latency.{md,json}.

@@ -8,7 +8,7 @@ TORCH_SPEC ?= torch==2.14.1 torchvision==0.29.1
 PYTEST_ARGS ?=
 DEMO_DIR ?= outputs/demo
 
-.PHONY: install test demo lint clean bench
+.PHONY: install test demo lint clean bench ablations ui
 
 install: $(VENV)/.installed
 
@@ -37,6 +37,17 @@ demo: install
 # on 2 CPU cores); the table goes to benchmarks/results/latency.{md,json}.
 bench: install
 	$(PY) benchmarks/latency.py
+
+# The paper's ablation table (CAGE, - Attn-UNet, - Perceiver, - DINOv2, DP on Transport at L0 and the
+# three L1 shifts): trains and evaluates every member as nested MLflow runs, then writes the table.
+# Re-running resumes. PRESET=smoke runs the grid in minutes; PRESET=paper is the paper's size (GPU).
+PRESET ?= cpu
+ablations: install
+	$(CAGE) study run ablations --preset $(PRESET)
+
+# MLflow's UI over the default store, on http://127.0.0.1:5000 (compare runs, charts, artifacts).
+ui: install
+	MLFLOW_SERVER_ENABLE_JOB_EXECUTION=false $(VENV)/bin/mlflow ui --backend-store-uri sqlite:///mlflow.db --host 127.0.0.1 --port 5000
 
 lint: install
 	$(VENV)/bin/ruff check cage tests

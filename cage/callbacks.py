@@ -1,8 +1,10 @@
-"""Training callbacks: EMA with Diffusion Policy's warm-up, config saving, policy export."""
+"""Training callbacks: EMA with Diffusion Policy's warm-up, throughput, config tracking, policy export."""
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
+from typing import Any
 
 import lightning.pytorch as pl
 import torch
@@ -11,7 +13,11 @@ from lightning.pytorch.cli import SaveConfigCallback
 from lightning.pytorch.loggers import MLFlowLogger
 from lightning.pytorch.utilities import rank_zero_info
 
+from cage import tracking
+from cage.constants import ACTION
+
 CONFIG_FILENAME = "config.yaml"
+RECORDED_KEYS = ("seed_everything", "trainer", "data", "model", "ckpt_path")
 
 
 class DiffusionEMA(WeightAveraging):
@@ -68,10 +74,39 @@ def run_directory(trainer: pl.Trainer) -> Path:
     return Path(trainer.log_dir or trainer.default_root_dir)
 
 
-class TrackedConfig(SaveConfigCallback):
-    """Writes the resolved config into the run folder and logs it as an MLflow artifact.
+class SamplesPerSecond(Callback):
+    """Logs ``train/samples_per_sec`` (all ranks together), averaged over each logging interval."""
 
-    Replaces LightningCLI's default, which asserts on a non-file MLflow tracking URI
+    def __init__(self) -> None:
+        self._start: float | None = None
+        self._samples = 0
+
+    def on_train_batch_start(self, trainer: pl.Trainer, *args: Any) -> None:
+        if self._start is None:
+            self._start = time.perf_counter()
+
+    def on_train_batch_end(
+        self, trainer: pl.Trainer, pl_module: pl.LightningModule, outputs, batch, batch_idx
+    ) -> None:
+        self._samples += batch[ACTION].shape[0]
+        if trainer.global_step % max(trainer.log_every_n_steps, 1):
+            return
+        elapsed = time.perf_counter() - self._start
+        rate = self._samples * trainer.world_size / max(elapsed, 1e-9)
+        pl_module.log("train/samples_per_sec", rate, batch_size=1, rank_zero_only=True)
+        self._start, self._samples = time.perf_counter(), 0
+
+    def on_train_epoch_end(self, *args: Any) -> None:
+        self._start = None  # validation time is not training throughput
+        self._samples = 0
+
+
+class TrackedConfig(SaveConfigCallback):
+    """Writes the resolved config into the run folder and records it on the MLflow run.
+
+    On the run: every config value as a parameter (``model/init_args/lr``), the YAML as an artifact, and
+    tags for the policy, the config files and preset, the experiment, the git commit and the data
+    manifest's hash. Replaces LightningCLI's default, which asserts on a non-file MLflow tracking URI
     (Lightning issue #19441).
     """
 
@@ -85,20 +120,54 @@ class TrackedConfig(SaveConfigCallback):
         path = run_directory(trainer) / CONFIG_FILENAME
         path.parent.mkdir(parents=True, exist_ok=True)
         self.parser.save(self.config, str(path), skip_none=False, overwrite=True, multifile=False)
-        if isinstance(trainer.logger, MLFlowLogger):
-            trainer.logger.experiment.log_artifact(trainer.logger.run_id, str(path))
+        logger = trainer.logger
+        if not isinstance(logger, MLFlowLogger):
+            return
+        client, run_id = logger.experiment, logger.run_id
+        config = self.config.clone().as_dict()
+        config_files = [str(f) for f in config.pop("config", None) or []]
+        reference = tracking.RunReference(logger._tracking_uri, run_id)
+        tracking.log_params(
+            reference, tracking.flatten_params({k: config[k] for k in RECORDED_KEYS if k in config})
+        )
+        client.log_artifact(run_id, str(path))
+        existing = client.get_run(run_id).data.tags
+        tags = {
+            f"{tracking.TAG}policy": type(pl_module).__name__,
+            f"{tracking.TAG}configs": ",".join(tracking.display_path(f) for f in config_files),
+            **tracking.git_tags(),
+        }
+        if (preset := tracking.preset_name(config_files)) and f"{tracking.TAG}preset" not in existing:
+            tags[f"{tracking.TAG}preset"] = preset
+        if f"{tracking.TAG}experiment" not in existing:
+            tags[f"{tracking.TAG}experiment"] = client.get_experiment(logger.experiment_id).name
+        manifest = getattr(trainer.datamodule, "manifest", None)
+        if manifest is not None:
+            tags[f"{tracking.TAG}data_manifest_sha256"] = tracking.manifest_sha256(manifest)
+        if shards := (config.get("data") or {}).get("shards"):
+            tags[f"{tracking.TAG}data_shards"] = str(shards)
+        for key, value in tags.items():
+            client.set_tag(run_id, key, value)
 
 
 class ExportPolicy(Callback):
-    """At the end of fit, exports the (EMA) policy to ``<run folder>/policy`` and logs it to MLflow.
+    """At the end of fit, exports the (EMA) policy to ``<run folder>/policy``; under MLflow, logs the
+    folder as an artifact and registers it in the Model Registry.
+
+    The registered model is named after the run's ``cage.experiment`` tag (``transport/cage`` ->
+    ``transport.cage``); each version gets the alias ``last``, and ``best`` while its final validation
+    loss is the lowest (MLflow reserves ``latest``: ``models:/<name>/latest`` is the newest version).
 
     Args:
         dirname: name of the export folder inside the run folder.
+        register: register the exported policy in the Model Registry.
     """
 
-    def __init__(self, dirname: str = "policy") -> None:
+    def __init__(self, dirname: str = "policy", register: bool = True) -> None:
         self.dirname = dirname
+        self.register = register
         self.export_dir: Path | None = None
+        self.model_version: tuple[str, str] | None = None
 
     def on_fit_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
         if trainer.fast_dev_run or not trainer.is_global_zero:
@@ -106,11 +175,29 @@ class ExportPolicy(Callback):
         run_dir = run_directory(trainer)
         config = run_dir / CONFIG_FILENAME
         extra = {CONFIG_FILENAME: config.read_text()} if config.is_file() else None
-        self.export_dir = pl_module.save_pretrained(run_dir / self.dirname, extra_files=extra)
         logger = trainer.logger
+        reference = None
         if isinstance(logger, MLFlowLogger):
-            logger.experiment.log_artifacts(logger.run_id, str(self.export_dir), artifact_path=self.dirname)
-            rank_zero_info(
-                f"MLflow run {logger.run_id} (experiment {logger.experiment_id}) at {logger._tracking_uri}"
-            )
+            reference = tracking.RunReference(logger._tracking_uri, logger.run_id, str(logger.experiment_id))
+            extra = {**(extra or {}), tracking.RUN_REFERENCE: tracking.run_reference_text(reference)}
+        self.export_dir = pl_module.save_pretrained(run_dir / self.dirname, extra_files=extra)
         rank_zero_info(f"Exported policy: {self.export_dir}")
+        if reference is None:
+            return
+        client = logger.experiment
+        client.log_artifacts(reference.run_id, str(self.export_dir), artifact_path=self.dirname)
+        if self.register:
+            experiment = client.get_run(reference.run_id).data.tags.get(f"{tracking.TAG}experiment")
+            name = tracking.registered_model_name(
+                experiment or client.get_experiment(logger.experiment_id).name
+            )
+            val_loss = trainer.callback_metrics.get("val/loss")
+            version = tracking.register_policy(
+                reference, name, self.dirname, None if val_loss is None else float(val_loss)
+            )
+            self.model_version = (name, version)
+            rank_zero_info(f"Registered model {name} version {version} (models:/{name}/{version})")
+        rank_zero_info(
+            f"MLflow run {reference.run_id} (experiment {reference.experiment_id}) "
+            f"at {reference.tracking_uri}"
+        )

@@ -8,14 +8,16 @@
 - ``cage data generate --task transport --episodes 50 --out DIR [--workers 2]``: scripted expert
   demonstrations in the simulator's training scene (`cage.data.sources.sim`).
 - ``cage evaluate --ckpt POLICY --task transport [--levels default] [--trials 15] --out DIR``: closed-loop
-  evaluation in the simulator, stage-wise success per generalization level (`cage.evaluation`).
+  evaluation in the simulator, stage-wise success per generalization level (`cage.evaluation`); the
+  results are recorded on the policy's MLflow run. POLICY: a folder, ``runs:/...`` or ``models:/...``.
+- ``cage study list | run NAME [--preset smoke|cpu|paper] | report NAME``: the experiment registry's
+  studies (`cage.study`), as nested MLflow runs, and their tables rebuilt from MLflow.
 """
 
 from __future__ import annotations
 
 import importlib
 import json
-import os
 import sys
 import warnings
 from pathlib import Path
@@ -26,27 +28,22 @@ from jsonargparse import lazy_instance
 from lightning.pytorch.cli import LightningCLI
 from lightning.pytorch.loggers import MLFlowLogger
 
-from cage.callbacks import ExportPolicy, TrackedConfig
+from cage.callbacks import ExportPolicy, SamplesPerSecond, TrackedConfig
 from cage.data.datamodule import DemoDataModule
 from cage.policies.base import DiffusionPolicy
+from cage.tracking import check_tracking_uri, default_tracking_uri
 
 EXTRA_COMMANDS = {
     "describe": "parameter counts of the configured policy (offline, meta device)",
     "data": "write data sets: `cage data {synthetic,generate} --out DIR --episodes N` (generate: --task)",
     "evaluate": "closed-loop evaluation in cage.sim: `cage evaluate --ckpt POLICY --task transport`",
+    "study": "registry studies: `cage study list | run NAME [--preset smoke|cpu|paper] | report NAME`",
 }
 
 
-def default_tracking_uri() -> str:
-    """``MLFLOW_TRACKING_URI`` if set, else a sqlite file in the working directory.
-
-    Explicit on purpose: Lightning's MLFlowLogger defaults to a file store that MLflow >= 3.13 refuses.
-    """
-    return os.environ.get("MLFLOW_TRACKING_URI") or f"sqlite:///{Path.cwd() / 'mlflow.db'}"
-
-
 class CageCLI(LightningCLI):
-    """LightningCLI with cage's defaults: MLflow logging, config artifacts, policy export."""
+    """LightningCLI with cage's defaults: MLflow logging (config, tags, metrics, checkpoints), policy
+    export and registration. An unreachable tracking server fails before anything runs."""
 
     def __init__(self, args: list[str] | None = None, run: bool = True, **kwargs: Any) -> None:
         super().__init__(
@@ -57,14 +54,20 @@ class CageCLI(LightningCLI):
             trainer_defaults={
                 "default_root_dir": "runs",
                 "logger": lazy_instance(
-                    MLFlowLogger, experiment_name="cage", tracking_uri=default_tracking_uri()
+                    MLFlowLogger, experiment_name="cage", tracking_uri=default_tracking_uri(), log_model=True
                 ),
-                "callbacks": [ExportPolicy()],
+                "callbacks": [SamplesPerSecond(), ExportPolicy()],
             },
             args=args,
             run=run,
             **kwargs,
         )
+
+    def instantiate_classes(self) -> None:
+        super().instantiate_classes()
+        for logger in self.trainer.loggers:
+            if isinstance(logger, MLFlowLogger):
+                check_tracking_uri(logger._tracking_uri)
 
 
 class _MetaCLI(CageCLI):
@@ -144,19 +147,72 @@ def evaluate_main(argv: list[str]) -> int:
     """``cage evaluate --ckpt POLICY --task TASK [--levels default] [--trials 15] [--out DIR] ...``."""
     from jsonargparse import ArgumentParser
 
+    from cage import tracking
     from cage.evaluation import evaluate, format_table
 
     parser = ArgumentParser(prog="cage evaluate", description="Closed-loop evaluation in cage.sim per level.")
-    parser.add_argument("--ckpt", required=True, help="exported policy folder (`cage fit`/`save_pretrained`)")
+    parser.add_argument(
+        "--ckpt", required=True,
+        help="exported policy: a folder, runs:/<run id>/policy or models:/<name>@<alias> "
+        "(e.g. models:/transport.cage@best)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--track", type=bool, default=True,
+        help="record the results on the MLflow run that trained the policy (when it has one)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--tracking_uri", type=str | None, default=None, help="MLflow store of runs:/ and models:/ URIs"
+    )
     # Every other option comes from evaluate's signature and docstring.
     parser.add_function_arguments(evaluate, skip={"policy_folder"})
     options = parser.parse_args(argv).as_dict()
-    results = evaluate(options.pop("ckpt"), **options)
+    ckpt, track, uri = options.pop("ckpt"), options.pop("track"), options.pop("tracking_uri")
+    if options["out"] is None and ckpt.startswith(("runs:/", "models:/")):
+        options["out"] = str(
+            Path("outputs")
+            / "evaluation"
+            / tracking.metric_key(ckpt.split(":/", 1)[1]).replace("/", "-")
+            / options["task"]
+        )
+    with tracking.resolve_policy(ckpt, uri) as (folder, run):
+        if track and run is not None:
+            tracking.check_tracking_uri(run.tracking_uri)  # before the rollouts, not after
+        results = evaluate(folder, **options)
     print(format_table(results))
+    if track and run is not None:
+        tracking.log_evaluation(run, results, Path(results["settings"]["out"]))
+        print(
+            f"Logged to MLflow run {run.run_id} at {run.tracking_uri} "
+            f"(metrics eval/{results['task']}/<level>/<stage>)"
+        )
+    return 0
+
+
+def study_main(argv: list[str]) -> int:
+    """``cage study list | run NAME [--preset P] [--force true] | report NAME [--preset P]``."""
+    from jsonargparse import CLI
+
+    from cage.study import list_studies, report_study, run_study
+
+    commands = {"list": list_studies, "run": run_study, "report": report_study}
+    result = CLI(commands, args=argv, as_positional=True)
+    if isinstance(result, str):
+        print(result)
     return 0
 
 
 def main(argv: list[str] | None = None) -> int:
+    from cage.study import RegistryError, StudyError
+    from cage.tracking import TrackingError
+
+    try:
+        return _dispatch(argv)
+    except (RegistryError, StudyError, TrackingError) as error:
+        print(f"cage: error: {error}", file=sys.stderr)
+        return 2
+
+
+def _dispatch(argv: list[str] | None) -> int:
     from_sys_argv = argv is None
     argv = sys.argv[1:] if from_sys_argv else list(argv)
     if argv and argv[0] == "describe":
@@ -165,6 +221,8 @@ def main(argv: list[str] | None = None) -> int:
         return data_main(argv[1:])
     if argv and argv[0] == "evaluate":
         return evaluate_main(argv[1:])
+    if argv and argv[0] == "study":
+        return study_main(argv[1:])
     if not argv or argv[0] in ("-h", "--help"):
         print("cage: train and evaluate visuomotor diffusion policies\n")
         print("  cage {fit,validate,test,predict} --config CONFIG ...   (LightningCLI; `cage fit --help`)")

@@ -1,4 +1,4 @@
-"""`evaluate` and `cage evaluate` against the real simulator (skipped while cage.sim lacks its API)."""
+"""`evaluate` and `cage evaluate` against the real simulator."""
 
 from __future__ import annotations
 
@@ -9,16 +9,8 @@ import pytest
 
 from cage.cli import main
 from cage.evaluation import evaluate, generate_positions
+from cage.sim import load_levels, task_spec
 from tests.test_policy_cage import tiny_cage
-
-try:
-    from cage.sim import TASKS, TabletopEnv, load_levels, task_spec  # noqa: F401  (the contract's API)
-
-    SIM_ERROR = None
-except ImportError as error:  # cage.sim is written in parallel; its API may not exist yet
-    SIM_ERROR = f"cage.sim does not provide the contract's API (docs/sim-contract.md) yet: {error}"
-
-needs_sim = pytest.mark.skipif(SIM_ERROR is not None, reason=SIM_ERROR or "")
 
 
 @pytest.fixture(scope="module")
@@ -29,7 +21,6 @@ def policy_folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return folder
 
 
-@needs_sim
 def test_evaluate_in_the_simulator_writes_every_artifact(policy_folder: Path, tmp_path: Path) -> None:
     levels = list(load_levels("default"))[:2]
     results = evaluate(policy_folder, "transport", trials=2, out=tmp_path, max_steps=6, level_names=levels)
@@ -46,7 +37,6 @@ def test_evaluate_in_the_simulator_writes_every_artifact(policy_folder: Path, tm
         assert (tmp_path / name).stat().st_size > 0, name
 
 
-@needs_sim
 def test_cli_runs_an_evaluation(policy_folder: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     level = next(iter(load_levels("default")))
     main(["evaluate", "--ckpt", str(policy_folder), "--task", "transport", "--trials", "1",
@@ -57,7 +47,6 @@ def test_cli_runs_an_evaluation(policy_folder: Path, tmp_path: Path, capsys: pyt
     assert level in capsys.readouterr().out  # the summary table
 
 
-@needs_sim
 def test_bad_task_or_level_is_one_clear_error_before_anything_runs(
     policy_folder: Path, tmp_path: Path
 ) -> None:
@@ -70,7 +59,6 @@ def test_bad_task_or_level_is_one_clear_error_before_anything_runs(
     assert not any(tmp_path.iterdir())
 
 
-@needs_sim
 @pytest.mark.parametrize("task", ["transport", "dumping"])
 def test_every_task_has_feasible_evaluation_positions(task: str) -> None:
     spec = task_spec(task)
@@ -101,7 +89,6 @@ def test_a_simulator_without_the_contract_api_is_one_clear_error(
     assert not (tmp_path / "out").exists()
 
 
-@needs_sim
 @pytest.mark.parametrize("name", ["DP", "RISELite"])
 def test_the_baselines_run_in_the_simulator(name: str, tmp_path: Path) -> None:
     """DP (RGB, T_o = 2) and RISE-lite (RGB-D point cloud, camera-frame actions) through one short trial."""

@@ -118,7 +118,7 @@ def evaluate(
         config=config,
         video=video,
         batch_size=batch_size,
-        settings={"levels_file": str(levels), "image_size": size, "device": device},
+        settings={"levels_file": str(levels), "image_size": size, "device": device, "out": str(out)},
         policy_info={"name": Path(policy_folder).name, "folder": str(Path(policy_folder).resolve())},
     )
 

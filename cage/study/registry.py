@@ -1,0 +1,270 @@
+"""The experiment registry: named experiments, presets and studies, read from ``registry/*.yaml``.
+
+Everything is checked when the registry loads (missing config files, unknown fields, duplicate names,
+studies naming unknown experiments), so a typo fails before a study trains anything.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+EXPERIMENTS_FILE, STUDIES_FILE, PRESETS_FILE = "experiments.yaml", "studies.yaml", "presets.yaml"
+METHODS = ("cage", "dp", "rise_lite")
+
+
+class RegistryError(ValueError):
+    """A registry file is wrong: the message names the file, the entry and the field."""
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """A config stack and its evaluation protocol (task, levels file, trials)."""
+
+    name: str
+    task: str
+    method: str
+    configs: tuple[Path, ...]
+    label: str
+    levels: str = "default"
+    trials: int = 15
+
+
+@dataclass(frozen=True)
+class Preset:
+    """How big a study runs: extra configs per method, data size and evaluation overrides."""
+
+    name: str
+    description: str
+    configs: Mapping[str, tuple[Path, ...]]
+    args: tuple[str, ...] = ()
+    episodes: int = 50
+    image_size: int = 224
+    trials: int | None = None
+    max_steps: int | None = None
+    video: bool = True
+
+
+@dataclass(frozen=True)
+class Study:
+    """A grid of experiments evaluated at the same levels; one table per task."""
+
+    name: str
+    description: str
+    experiments: tuple[str, ...]
+    levels: tuple[str, ...]
+    stages: tuple[str, ...] | None = None
+
+
+@dataclass(frozen=True)
+class Member:
+    """One experiment of a study at one preset: what `cage fit` and `cage evaluate` get."""
+
+    experiment: Experiment
+    configs: tuple[Path, ...]
+    args: tuple[str, ...]
+    trials: int
+    max_steps: int | None
+    video: bool
+    fingerprint: str = field(compare=False)
+
+
+@dataclass(frozen=True)
+class Registry:
+    root: Path
+    experiments: Mapping[str, Experiment]
+    studies: Mapping[str, Study]
+    presets: Mapping[str, Preset]
+
+    def study(self, name: str) -> Study:
+        if name not in self.studies:
+            raise RegistryError(
+                f"unknown study {name!r}; {self.root / STUDIES_FILE} defines {', '.join(self.studies)}"
+            )
+        return self.studies[name]
+
+    def preset(self, name: str) -> Preset:
+        if name not in self.presets:
+            raise RegistryError(
+                f"unknown preset {name!r}; {self.root / PRESETS_FILE} defines {', '.join(self.presets)}"
+            )
+        return self.presets[name]
+
+    def member(self, experiment: str, preset: Preset, levels: tuple[str, ...]) -> Member:
+        """The experiment at ``preset``; its fingerprint changes with anything that shapes its result."""
+        exp = self.experiments[experiment]
+        if exp.method not in preset.configs:
+            raise RegistryError(
+                f"{self.root / PRESETS_FILE}: preset {preset.name!r} has no configs for "
+                f"method {exp.method!r} "
+                f"(needed by experiment {exp.name!r})"
+            )
+        configs = (*exp.configs, *preset.configs[exp.method])
+        trials = preset.trials if preset.trials is not None else exp.trials
+        digest = hashlib.sha256()
+        for path in configs:
+            name = os.path.relpath(path, self.root.parent)
+            digest.update(name.encode() + b"\0" + path.read_bytes() + b"\0")
+        protocol = {
+            "args": preset.args, "task": exp.task,
+            "episodes": preset.episodes, "image_size": preset.image_size,
+            "levels_file": exp.levels, "levels": levels, "trials": trials, "max_steps": preset.max_steps,
+        }  # fmt: skip
+        digest.update(json.dumps(protocol, sort_keys=True).encode())
+        return Member(
+            exp, configs, preset.args, trials, preset.max_steps, preset.video, digest.hexdigest()[:16]
+        )
+
+
+def default_registry_dir() -> Path:
+    """``./registry`` if present, else the one beside cage's source (an editable install's checkout)."""
+    here = Path("registry")
+    if here.is_dir():
+        return here
+    return Path(__file__).resolve().parents[2] / "registry"
+
+
+def load_registry(folder: str | Path | None = None) -> Registry:
+    """Read and check ``experiments.yaml``, ``presets.yaml`` and ``studies.yaml`` in ``folder``."""
+    folder = Path(folder) if folder is not None else default_registry_dir()
+    if not folder.is_dir():
+        raise RegistryError(
+            f"no registry folder at {folder} (run from the project root or pass --registry DIR)"
+        )
+    project = folder.resolve().parent
+    root = folder.resolve()
+    experiments = {
+        name: _experiment(name, fields, root / EXPERIMENTS_FILE, project)
+        for name, fields in _load(root / EXPERIMENTS_FILE).items()
+    }
+    presets = {
+        name: _preset(name, fields, root / PRESETS_FILE, project)
+        for name, fields in _load(root / PRESETS_FILE).items()
+    }
+    studies = {
+        name: _study(name, fields, root / STUDIES_FILE, experiments)
+        for name, fields in _load(root / STUDIES_FILE).items()
+    }
+    return Registry(root, experiments, studies, presets)
+
+
+# Parsing -------------------------------------------------------------------------------------------
+
+
+def _load(path: Path) -> dict[str, dict[str, Any]]:
+    if not path.is_file():
+        raise RegistryError(f"{path}: registry file not found")
+
+    class UniqueKeys(yaml.SafeLoader):
+        def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict:
+            seen: set[Any] = set()
+            for key_node, _ in node.value:
+                key = self.construct_object(key_node, deep=deep)
+                if key in seen:
+                    raise RegistryError(
+                        f"{path}, line {key_node.start_mark.line + 1}: duplicate name {key!r}"
+                    )
+                seen.add(key)
+            return super().construct_mapping(node, deep)
+
+    try:
+        document = yaml.load(path.read_text(), Loader=UniqueKeys)  # noqa: S506 (a SafeLoader subclass)
+    except yaml.YAMLError as error:
+        raise RegistryError(f"{path}: not valid YAML ({error})") from None
+    document = document or {}
+    if not isinstance(document, dict) or not all(isinstance(v, dict) for v in document.values()):
+        raise RegistryError(f"{path}: expected a mapping of names to entries")
+    return document
+
+
+def _fields(fields: Mapping[str, Any], where: str, required: set[str], optional: set[str]) -> None:
+    unknown = set(fields) - required - optional
+    if unknown:
+        raise RegistryError(
+            f"{where}: unknown field(s) {sorted(unknown)}; valid: {sorted(required | optional)}"
+        )
+    missing = required - set(fields)
+    if missing:
+        raise RegistryError(f"{where}: missing field(s) {sorted(missing)}")
+
+
+def _config_paths(paths: Any, where: str, project: Path) -> tuple[Path, ...]:
+    if not isinstance(paths, list):
+        raise RegistryError(f"{where}: expected a list of config files, got {paths!r}")
+    resolved = tuple(project / p for p in paths)
+    for given, path in zip(paths, resolved, strict=True):
+        if not path.is_file():
+            raise RegistryError(f"{where}: config {given!r} not found (looked for {path})")
+    return resolved
+
+
+def _experiment(name: str, fields: dict[str, Any], path: Path, project: Path) -> Experiment:
+    where = f"{path}: experiment {name!r}"
+    _fields(fields, where, {"task", "method", "configs"}, {"label", "evaluation"})
+    if fields["method"] not in METHODS:
+        raise RegistryError(f"{where}, field 'method': {fields['method']!r} is not one of {list(METHODS)}")
+    evaluation = fields.get("evaluation") or {}
+    _fields(evaluation, f"{where}, field 'evaluation'", set(), {"levels", "trials"})
+    return Experiment(
+        name=name,
+        task=str(fields["task"]),
+        method=fields["method"],
+        configs=_config_paths(fields["configs"], f"{where}, field 'configs'", project),
+        label=str(fields.get("label", name)),
+        levels=str(evaluation.get("levels", "default")),
+        trials=int(evaluation.get("trials", 15)),
+    )
+
+
+def _preset(name: str, fields: dict[str, Any], path: Path, project: Path) -> Preset:
+    where = f"{path}: preset {name!r}"
+    _fields(fields, where, {"configs"}, {"description", "args", "data", "evaluation"})
+    configs = fields["configs"] or {}
+    unknown = set(configs) - set(METHODS)
+    if unknown:
+        raise RegistryError(
+            f"{where}, field 'configs': unknown method(s) {sorted(unknown)}; valid: {list(METHODS)}"
+        )
+    data = fields.get("data") or {}
+    _fields(data, f"{where}, field 'data'", set(), {"episodes", "image_size"})
+    evaluation = fields.get("evaluation") or {}
+    _fields(evaluation, f"{where}, field 'evaluation'", set(), {"trials", "max_steps", "video"})
+    return Preset(
+        name=name,
+        description=str(fields.get("description", "")),
+        configs={m: _config_paths(p, f"{where}, field 'configs.{m}'", project) for m, p in configs.items()},
+        args=tuple(str(a) for a in fields.get("args") or ()),
+        episodes=int(data.get("episodes", 50)),
+        image_size=int(data.get("image_size", 224)),
+        trials=evaluation.get("trials"),
+        max_steps=evaluation.get("max_steps"),
+        video=bool(evaluation.get("video", True)),
+    )
+
+
+def _study(name: str, fields: dict[str, Any], path: Path, experiments: Mapping[str, Experiment]) -> Study:
+    where = f"{path}: study {name!r}"
+    _fields(fields, where, {"experiments", "levels"}, {"description", "stages"})
+    members = list(fields["experiments"])
+    unknown = [m for m in members if m not in experiments]
+    if unknown:
+        raise RegistryError(
+            f"{where}, field 'experiments': unknown experiment(s) {unknown}; see {EXPERIMENTS_FILE}"
+        )
+    if len(set(members)) != len(members):
+        raise RegistryError(f"{where}, field 'experiments': an experiment is listed twice: {members}")
+    stages = fields.get("stages")
+    return Study(
+        name=name,
+        description=str(fields.get("description", "")),
+        experiments=tuple(members),
+        levels=tuple(fields["levels"]),
+        stages=tuple(stages) if stages else None,
+    )

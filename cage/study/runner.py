@@ -1,0 +1,258 @@
+"""`cage study run`: train and evaluate every member of a study as nested MLflow runs under one parent.
+
+Re-running resumes: a member whose last run finished (trained, evaluated, logged) with the same
+fingerprint is skipped; a member whose configs or protocol changed since is an error unless ``force``;
+an interrupted member is trained again (its old run is marked superseded).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+from cage import tracking
+from cage.study.registry import Member, Preset, Registry, Study, load_registry
+
+ROLE, STUDY, PRESET, MEMBER, STATUS, FINGERPRINT = (
+    f"{tracking.TAG}{k}" for k in ("role", "study", "preset", "member", "status", "fingerprint")
+)
+MEMBERS, LEVELS, STAGES = (f"{tracking.TAG}{k}" for k in ("members", "levels", "stages"))
+DONE, SUPERSEDED = "done", "superseded"
+
+
+class StudyError(RuntimeError):
+    """A study cannot run as asked (a member changed since it ran, data that contradicts the preset)."""
+
+
+@dataclass
+class MemberOutcome:
+    name: str
+    run_id: str
+    trained: bool  # False: skipped, finished earlier with the same fingerprint
+
+
+def experiment_name(study: str) -> str:
+    return f"study/{study}"
+
+
+def find_parent(client, experiment_id: str, study: str, preset: str):
+    """The newest parent run of ``study`` at ``preset``, or None."""
+    runs = client.search_runs(
+        [experiment_id],
+        filter_string=(
+            f"tags.`{ROLE}` = 'study' and tags.`{STUDY}` = '{study}' and tags.`{PRESET}` = '{preset}'"
+        ),
+        order_by=["attributes.start_time DESC"],
+        max_results=1,
+    )
+    return runs[0] if runs else None
+
+
+def member_runs(client, experiment_id: str, parent_id: str) -> dict[str, object]:
+    """Member name -> its newest run under ``parent_id`` that is not superseded."""
+    runs = client.search_runs(
+        [experiment_id],
+        filter_string=f"tags.`mlflow.parentRunId` = '{parent_id}'",
+        order_by=["attributes.start_time DESC"],
+        max_results=10_000,
+    )
+    newest: dict[str, object] = {}
+    for run in runs:
+        tags = run.data.tags
+        if tags.get(STATUS) != SUPERSEDED and tags.get(MEMBER) not in newest:
+            newest[tags.get(MEMBER)] = run
+    return newest
+
+
+def run_study(
+    name: str,
+    preset: str = "cpu",
+    registry: str | Path | None = None,
+    force: bool = False,
+    out: str | Path = "outputs/studies",
+    data_root: str | Path = "data",
+    tracking_uri: str | None = None,
+) -> list[MemberOutcome]:
+    """Train and evaluate every member of study ``name`` at ``preset``, then attach its report.
+
+    Args:
+        name: a study of ``registry/studies.yaml``.
+        preset: a preset of ``registry/presets.yaml`` (smoke, cpu, paper).
+        registry: the registry folder (default: ``./registry``).
+        force: retrain members whose configs changed since they ran, instead of stopping.
+        out: training runs and evaluation reports go to ``<out>/<study>/<preset>/<member>``.
+        data_root: demonstrations are generated once per task into ``<data_root>/<preset>/<task>``.
+        tracking_uri: MLflow store (default: ``MLFLOW_TRACKING_URI``, else ``sqlite:///mlflow.db``).
+    """
+    from mlflow import MlflowClient
+
+    reg = load_registry(registry)
+    study, chosen = reg.study(name), reg.preset(preset)
+    members = [reg.member(e, chosen, study.levels) for e in study.experiments]
+    uri = tracking_uri or tracking.default_tracking_uri()
+    tracking.check_tracking_uri(uri)
+    client = MlflowClient(tracking_uri=uri)
+    experiment = client.get_experiment_by_name(experiment_name(name))
+    experiment_id = (
+        experiment.experiment_id if experiment else client.create_experiment(experiment_name(name))
+    )
+
+    parent = find_parent(client, experiment_id, name, preset)
+    existing = member_runs(client, experiment_id, parent.info.run_id) if parent else {}
+    changed = [
+        f"{m.experiment.name} (fingerprint {existing[m.experiment.name].data.tags.get(FINGERPRINT)}, "
+        f"now {m.fingerprint})"
+        for m in members
+        if m.experiment.name in existing
+        and existing[m.experiment.name].data.tags.get(STATUS) == DONE
+        and existing[m.experiment.name].data.tags.get(FINGERPRINT) != m.fingerprint
+    ]
+    if changed and not force:
+        raise StudyError(
+            f"study {name!r} ({preset}): member(s) changed since they ran: {'; '.join(changed)}. "
+            "Pass --force to retrain them (their old runs are kept, marked superseded)."
+        )
+    if parent is None:
+        parent = client.create_run(
+            experiment_id,
+            run_name=f"{name} ({preset})",
+            tags={ROLE: "study", STUDY: name, PRESET: preset, "mlflow.note.content": study.description},
+        )
+    parent_id = parent.info.run_id
+    client.update_run(parent_id, status="RUNNING")
+    # Tags, not params: a study may gain members or levels between two runs (params are immutable).
+    for key, values in ((MEMBERS, study.experiments), (LEVELS, study.levels), (STAGES, study.stages or ())):
+        client.set_tag(parent_id, key, ",".join(values))
+
+    outcomes = []
+    try:
+        for member in members:
+            previous = existing.get(member.experiment.name)
+            if previous is not None and previous.data.tags.get(STATUS) == DONE:
+                if previous.data.tags.get(FINGERPRINT) == member.fingerprint:
+                    print(
+                        f"[{name}] {member.experiment.name}: finished earlier "
+                        f"(run {previous.info.run_id}), skipped"
+                    )
+                    outcomes.append(
+                        MemberOutcome(member.experiment.name, previous.info.run_id, trained=False)
+                    )
+                    continue
+            if previous is not None:
+                client.set_tag(previous.info.run_id, STATUS, SUPERSEDED)
+            run_id = _run_member(
+                client, uri, experiment_id, parent_id, study, chosen, member, Path(out), Path(data_root)
+            )
+            outcomes.append(MemberOutcome(member.experiment.name, run_id, trained=True))
+    except BaseException:
+        client.set_terminated(parent_id, status="FAILED")
+        raise
+
+    from cage.study.report import report_study
+
+    report_study(name, preset, out=out, tracking_uri=uri)
+    client.set_terminated(parent_id, status="FINISHED")
+    return outcomes
+
+
+def _run_member(
+    client, uri: str, experiment_id: str, parent_id: str, study: Study, preset: Preset, member: Member,
+    out: Path, data_root: Path,
+) -> str:  # fmt: skip
+    from cage.callbacks import ExportPolicy
+    from cage.cli import CageCLI
+    from cage.evaluation import evaluate
+
+    exp = member.experiment
+    shards = ensure_data(exp.task, preset, data_root)
+    run = client.create_run(
+        experiment_id,
+        run_name=exp.name,
+        tags={
+            "mlflow.parentRunId": parent_id, ROLE: "member", STUDY: study.name, PRESET: preset.name,
+            MEMBER: exp.name, f"{tracking.TAG}experiment": exp.name, FINGERPRINT: member.fingerprint,
+            STATUS: "training", f"{tracking.TAG}task": exp.task, f"{tracking.TAG}label": exp.label,
+        },
+    )  # fmt: skip
+    run_id = run.info.run_id
+    folder = out / study.name / preset.name / re.sub(r"[^A-Za-z0-9_.-]", "_", exp.name)
+    print(f"[{study.name}] {exp.name}: training (run {run_id})")
+    logger = {
+        "class_path": "lightning.pytorch.loggers.MLFlowLogger",
+        "init_args": {
+            "tracking_uri": uri, "run_id": run_id, "experiment_name": experiment_name(study.name),
+            "log_model": True,
+        },
+    }  # fmt: skip
+    args = [
+        "fit", *(f"--config={p}" for p in member.configs), f"--data.shards={shards}",
+        f"--trainer.default_root_dir={folder / 'runs'}", f"--trainer.logger={json.dumps(logger)}",
+        *member.args,
+    ]  # fmt: skip
+    try:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message="LightningCLI's args parameter")
+            cli = CageCLI(args=args)
+        export = next(c for c in cli.trainer.callbacks if isinstance(c, ExportPolicy)).export_dir
+        if export is None:
+            raise StudyError(f"{exp.name}: training ended without an exported policy")
+        client.set_tag(run_id, STATUS, "evaluating")
+        print(
+            f"[{study.name}] {exp.name}: evaluating at {', '.join(study.levels)} "
+            f"({member.trials} trials each)"
+        )
+        results = evaluate(
+            export, exp.task, levels=exp.levels, trials=member.trials, out=folder / "evaluation",
+            level_names=list(study.levels), max_steps=member.max_steps, video=member.video,
+        )  # fmt: skip
+        tracking.log_evaluation(tracking.RunReference(uri, run_id), results, folder / "evaluation")
+        client.set_tag(run_id, STAGES, ",".join(results["stages"]))
+    except BaseException:
+        client.set_tag(run_id, STATUS, "failed")
+        client.set_terminated(run_id, status="FAILED")
+        raise
+    client.set_tag(run_id, STATUS, DONE)
+    return run_id
+
+
+def ensure_data(task: str, preset: Preset, data_root: Path) -> Path:
+    """``<data_root>/<preset>/<task>``: generated on first use, checked against the preset afterwards."""
+    from cage.data.manifest import MANIFEST_NAME
+
+    folder = data_root / preset.name / task
+    manifest_path = folder / MANIFEST_NAME
+    if not manifest_path.is_file():
+        from cage.data.sources.sim import generate
+
+        workers = max(1, min(os.cpu_count() or 1, 2, preset.episodes // 4))
+        print(f"generating {preset.episodes} {task} demonstrations at {preset.image_size} px into {folder}")
+        generate(task, preset.episodes, str(folder), workers=workers, image_size=preset.image_size)
+        return folder
+    manifest = json.loads(manifest_path.read_text())
+    size = manifest["cameras"]["fixed"]["height"]
+    if manifest["num_episodes"] != preset.episodes or size != preset.image_size:
+        raise StudyError(
+            f"{manifest_path}: {manifest['num_episodes']} episodes at {size} px, "
+            f"but preset {preset.name!r} asks "
+            f"for {preset.episodes} at {preset.image_size} px; remove {folder} to regenerate it"
+        )
+    return folder
+
+
+def list_studies(registry: str | Path | None = None) -> str:
+    """The studies, their members and levels, and the presets (for ``cage study list``)."""
+    reg: Registry = load_registry(registry)
+    lines = []
+    for study in reg.studies.values():
+        lines.append(f"{study.name}: {study.description}")
+        lines.append(f"  levels: {', '.join(study.levels)}")
+        for name in study.experiments:
+            exp = reg.experiments[name]
+            stack = " + ".join(os.path.relpath(p, reg.root.parent) for p in exp.configs)
+            lines.append(f"  - {name:<32} {exp.label:<26} {stack}")
+    lines.append("presets: " + "; ".join(f"{p.name} ({p.description})" for p in reg.presets.values()))
+    return "\n".join(lines)

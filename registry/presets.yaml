@@ -1,0 +1,28 @@
+# Presets: how big a study runs. `cage study run NAME --preset P`. Fields:
+#   configs:    per method, configs composed after the experiment's stack
+#   args:       extra `cage fit` arguments, for every member
+#   data:       the demonstrations each task is trained on (generated once into data/<preset>/<task>)
+#   evaluation: overrides of the experiments' protocol (trials, max_steps, video)
+
+paper:
+  description: the paper's configuration (DINOv2-L, 224 px, 500 epochs); a GPU per member
+  configs: {cage: [], dp: [], rise_lite: []}
+  data: {episodes: 50, image_size: 224}
+
+cpu:
+  description: the CPU presets (small models, 128 px data), about 25 minutes of training per member on 2 cores
+  configs:
+    cage: [experiments/presets/cpu.yaml]
+    dp: [experiments/presets/cpu_dp.yaml]
+    rise_lite: [experiments/presets/cpu_rise_lite.yaml]
+  args: [--trainer.max_epochs=12]
+  data: {episodes: 50, image_size: 128}
+
+smoke:
+  description: every code path in seconds per member (two optimizer steps, one trial per level); numbers mean nothing
+  configs:
+    cage: [experiments/presets/cpu.yaml, experiments/presets/smoke.yaml]
+    dp: [experiments/presets/cpu_dp.yaml, experiments/presets/smoke.yaml]
+    rise_lite: [experiments/presets/cpu_rise_lite.yaml, experiments/presets/smoke.yaml]
+  data: {episodes: 2, image_size: 96}
+  evaluation: {trials: 1, max_steps: 8, video: false}

@@ -1,0 +1,259 @@
+"""The experiment registry and `cage study`: loading checks, resume, changed members, reports, and a
+smoke study against a real MLflow server on loopback (queried through its REST API)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.parse
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+from cage.cli import main
+from cage.study import RegistryError, StudyError, load_registry, run_study
+from tests.conftest import ROOT, TINY
+
+SMOKE_ARGS = [
+    "--trainer.max_steps=2", "--trainer.limit_train_batches=2", "--trainer.limit_val_batches=1",
+    "--trainer.check_val_every_n_epoch=1", "--trainer.num_sanity_val_steps=0",
+    "--trainer.enable_checkpointing=false",
+    "--trainer.callbacks=[]",
+]  # fmt: skip
+
+
+def write_registry(root: Path, experiments: str, studies: str, presets: str) -> Path:
+    folder = root / "registry"
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "experiments.yaml").write_text(experiments)
+    (folder / "studies.yaml").write_text(studies)
+    (folder / "presets.yaml").write_text(presets)
+    return folder
+
+
+def tiny_registry(root: Path, preset_args: list[str]) -> Path:
+    """One member: the tiny CAGE on two generated Transport demonstrations at 32 px."""
+    return write_registry(
+        root,
+        "transport/tiny:\n  task: transport\n  method: cage\n"
+        f"  configs: [{ROOT / 'experiments/transport.yaml'}, {TINY}]\n"
+        "  label: tiny CAGE\n",
+        "tiny:\n  experiments: [transport/tiny]\n  levels: [L0, L1_cam]\n",
+        f"smoke:\n  configs: {{cage: []}}\n  args: {json.dumps(preset_args)}\n"
+        "  data: {episodes: 2, image_size: 32}\n  evaluation: {trials: 1, max_steps: 4, video: false}\n",
+    )
+
+
+# Registry ------------------------------------------------------------------------------------------
+
+
+def test_the_shipped_registry_loads_and_every_study_member_exists() -> None:
+    registry = load_registry(ROOT / "registry")
+    assert set(registry.studies) == {"ablations", "generalization", "obs-horizon", "geo-aug"}
+    assert registry.study("ablations").experiments == (
+        "transport/cage", "transport/cage-no-attn-unet", "transport/cage-no-perceiver",
+        "transport/cage-no-dinov2", "transport/dp",
+    )  # fmt: skip
+    assert registry.study("ablations").levels == ("L0", "L1_bg", "L1_obj", "L1_cam")
+    for preset in ("smoke", "cpu", "paper"):
+        for study in registry.studies.values():
+            for name in study.experiments:
+                member = registry.member(name, registry.preset(preset), study.levels)
+                assert all(p.is_file() for p in member.configs)
+    # A fingerprint is a function of what shapes the result: another preset, another fingerprint.
+    smoke = registry.member("transport/cage", registry.preset("smoke"), ("L0",))
+    cpu = registry.member("transport/cage", registry.preset("cpu"), ("L0",))
+    assert smoke.fingerprint != cpu.fingerprint
+    assert (
+        smoke.fingerprint == registry.member("transport/cage", registry.preset("smoke"), ("L0",)).fingerprint
+    )
+
+
+ENTRY = "a:\n  task: transport\n  method: cage\n  configs: []\n"
+
+
+@pytest.mark.parametrize(
+    ("experiments", "studies", "message"),
+    [
+        (
+            ENTRY.replace("[]", "[experiments/missing.yaml]"),
+            "",
+            "config 'experiments/missing.yaml' not found",
+        ),
+        (ENTRY + ENTRY.replace("cage", "dp"), "", "line 5: duplicate name 'a'"),
+        (ENTRY + "  lable: typo\n", "", "unknown field(s) ['lable']"),
+        (ENTRY.replace("cage", "act"), "", "'act' is not one of"),
+        (ENTRY, "s:\n  experiments: [b]\n  levels: [L0]\n", "unknown experiment(s) ['b']"),
+    ],
+)
+def test_bad_registry_entries_are_one_clear_error(
+    tmp_path: Path, experiments: str, studies: str, message: str
+) -> None:
+    folder = write_registry(tmp_path, experiments, studies, "")
+    with pytest.raises(RegistryError) as error:
+        load_registry(folder)
+    assert message in str(error.value)
+    assert str(folder) in str(error.value)  # names the file
+
+
+def test_unknown_study_lists_the_known_ones(capsys: pytest.CaptureFixture) -> None:
+    assert main(["study", "run", "ablation", "--registry", str(ROOT / "registry")]) == 2
+    error = capsys.readouterr().err
+    assert "unknown study 'ablation'" in error and "ablations, generalization, obs-horizon, geo-aug" in error
+
+
+def test_study_list_shows_members_and_presets(capsys: pytest.CaptureFixture) -> None:
+    assert main(["study", "list", "--registry", str(ROOT / "registry")]) == 0
+    out = capsys.readouterr().out
+    assert (
+        "transport/cage-no-perceiver" in out
+        and "smoke" in out
+        and "experiments/ablations/no_dinov2.yaml" in out
+    )
+
+
+# Running, resuming, reporting ----------------------------------------------------------------------
+
+
+def test_study_resumes_and_refuses_a_changed_member_unless_forced(tmp_path: Path) -> None:
+    from mlflow import MlflowClient
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    common = {"out": tmp_path / "out", "data_root": tmp_path / "data", "tracking_uri": uri}
+    registry = tiny_registry(tmp_path, SMOKE_ARGS)
+    (first,) = run_study("tiny", "smoke", registry=registry, **common)
+    assert first.trained
+    (again,) = run_study("tiny", "smoke", registry=registry, **common)
+    assert not again.trained and again.run_id == first.run_id  # finished: skipped, nothing retrained
+
+    registry = tiny_registry(tmp_path, [*SMOKE_ARGS, "--model.init_args.lr=0.001"])
+    with pytest.raises(StudyError, match="changed since they ran: transport/tiny.*--force"):
+        run_study("tiny", "smoke", registry=registry, **common)
+    (forced,) = run_study("tiny", "smoke", registry=registry, force=True, **common)
+    assert forced.trained and forced.run_id != first.run_id
+
+    client = MlflowClient(uri)
+    assert client.get_run(first.run_id).data.tags["cage.status"] == "superseded"
+    assert client.get_run(forced.run_id).data.params["model/init_args/lr"] == "0.001"
+    table = (tmp_path / "out" / "tiny" / "smoke" / "report" / "table.csv").read_text().splitlines()
+    assert table[0] == "task,member,label,run_id,level,stage,success_rate"
+    assert len(table) == 1 + 2 * 3  # one member x 2 levels x 3 stages: the superseded run is not in it
+    assert all(forced.run_id in row for row in table[1:])
+
+
+# A real MLflow server ------------------------------------------------------------------------------
+
+
+@pytest.fixture
+def mlflow_server(tmp_path: Path):
+    """``mlflow server`` on 127.0.0.1 with a sqlite store in a temp dir; stopped by PID afterwards."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    log = open(tmp_path / "server.log", "wb")  # noqa: SIM115 (closed below)
+    server = subprocess.Popen(
+        [sys.executable, "-m", "mlflow", "server", "--host", "127.0.0.1", "--port", str(port),
+         "--workers", "1", "--backend-store-uri", f"sqlite:///{tmp_path / 'server.db'}",
+         "--artifacts-destination", str(tmp_path / "artifacts")],
+        stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
+        # Tracking needs no job runner (GenAI jobs: several worker processes otherwise).
+        env={**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"},
+    )  # fmt: skip
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 120
+        while True:
+            try:
+                with urllib.request.urlopen(f"{url}/health", timeout=2) as response:
+                    if response.status == 200:
+                        break
+            except OSError:
+                pass
+            if server.poll() is not None or time.monotonic() > deadline:
+                pytest.fail(f"mlflow server did not start: {(tmp_path / 'server.log').read_text()[-2000:]}")
+            time.sleep(0.5)
+        yield url
+    finally:
+        os.killpg(server.pid, signal.SIGTERM)  # the server and its workers: one process group
+        try:
+            server.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            pass
+        try:
+            os.killpg(server.pid, signal.SIGKILL)  # whatever of the group outlived the leader
+        except ProcessLookupError:
+            pass
+        server.wait()
+        log.close()
+
+
+def rest(url: str, endpoint: str, **query) -> dict:
+    params = urllib.parse.urlencode(query)
+    with urllib.request.urlopen(f"{url}/api/2.0/mlflow/{endpoint}?{params}", timeout=30) as response:
+        return json.loads(response.read())
+
+
+def rest_post(url: str, endpoint: str, body: dict) -> dict:
+    request = urllib.request.Request(
+        f"{url}/api/2.0/mlflow/{endpoint}",
+        data=json.dumps(body).encode(),
+        headers={"Content-Type": "application/json"},
+    )
+    with urllib.request.urlopen(request, timeout=30) as response:
+        return json.loads(response.read())
+
+
+def test_smoke_ablation_study_against_a_real_server(mlflow_server: str, tmp_path: Path, monkeypatch) -> None:
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", mlflow_server)
+    code = main(["study", "run", "ablations", "--preset", "smoke", "--registry", str(ROOT / "registry"),
+                 "--out", str(tmp_path / "out"), "--data_root", str(tmp_path / "data")])  # fmt: skip
+    assert code == 0
+
+    experiment = rest(mlflow_server, "experiments/get-by-name", experiment_name="study/ablations")[
+        "experiment"
+    ]
+    search = {"experiment_ids": [experiment["experiment_id"]]}
+    (parent,) = rest_post(mlflow_server, "runs/search", {**search, "filter": "tags.`cage.role` = 'study'"})[
+        "runs"
+    ]
+    parent_id = parent["info"]["run_id"]
+    assert parent["info"]["status"] == "FINISHED"
+    children = rest_post(
+        mlflow_server, "runs/search", {**search, "filter": f"tags.`mlflow.parentRunId` = '{parent_id}'"}
+    )
+    tags = [{t["key"]: t["value"] for t in run["data"]["tags"]} for run in children["runs"]]
+    members = {
+        "transport/cage",
+        "transport/cage-no-attn-unet",
+        "transport/cage-no-perceiver",
+        "transport/cage-no-dinov2",
+        "transport/dp",
+    }
+    assert {t["cage.member"] for t in tags} == members
+    assert all(t["cage.status"] == "done" and t["cage.preset"] == "smoke" for t in tags)
+    for run in children["runs"]:
+        metrics = {m["key"] for m in run["data"]["metrics"]}
+        expected = {
+            f"eval/transport/{lvl}/{s}"
+            for lvl in ("L0", "L1_bg", "L1_obj", "L1_cam")
+            for s in ("reach", "grasp", "drop")
+        }
+        assert expected <= metrics and "train/loss" in metrics and "val/loss" in metrics
+    report = rest(mlflow_server, "artifacts/list", run_id=parent_id, path="report")
+    assert {f["path"] for f in report["files"]} == {"report/table.md", "report/table.csv", "report/table.png"}
+    models = rest(mlflow_server, "registered-models/search")["registered_models"]
+    assert {"transport.cage", "transport.dp"} <= {m["name"] for m in models}
+
+    # The table comes back from MLflow alone, without the outputs folder.
+    code = main(["study", "report", "ablations", "--preset", "smoke", "--out", str(tmp_path / "again")])
+    assert code == 0
+    markdown = (tmp_path / "again" / "ablations" / "smoke" / "report" / "table.md").read_text()
+    for label in ("CAGE (ours)", "- Attn-UNet", "- Causal Obs. Perceiver", "- DINOv2", "DP"):
+        assert f"| {label} |" in markdown
+    assert "L1_cam drop" in markdown

@@ -1,0 +1,159 @@
+"""MLflow tracking of `cage fit` and `cage evaluate`: params, tags, metrics, artifacts, Model Registry."""
+
+from __future__ import annotations
+
+import json
+import socket
+from pathlib import Path
+
+import pytest
+from mlflow import MlflowClient
+
+from cage import tracking
+from cage.cli import main
+from tests.conftest import TINY, TRANSPORT
+
+
+def logger_arg(uri: str, experiment: str) -> str:
+    init = {"tracking_uri": uri, "experiment_name": experiment, "log_model": True}
+    return json.dumps({"class_path": "lightning.pytorch.loggers.MLFlowLogger", "init_args": init})
+
+
+def artifact_paths(client: MlflowClient, run_id: str, path: str | None = None) -> set[str]:
+    found = set()
+    for item in client.list_artifacts(run_id, path):
+        found |= artifact_paths(client, run_id, item.path) if item.is_dir else {item.path}
+    return found
+
+
+@pytest.fixture(scope="module")
+def tracked_fit(synthetic_shards: Path, tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """One short tracked fit into its own sqlite store: the run, the store and the exported policy."""
+    root = tmp_path_factory.mktemp("tracked")
+    uri = f"sqlite:///{root / 'mlflow.db'}"
+    code = main(
+        ["fit", "--config", TRANSPORT, "--config", TINY, "--data.shards", str(synthetic_shards),
+         "--trainer.max_epochs", "1", "--trainer.limit_train_batches", "2",
+         "--trainer.limit_val_batches", "1", "--trainer.check_val_every_n_epoch", "1",
+         "--trainer.default_root_dir", str(root / "runs"),
+         "--trainer.logger", logger_arg(uri, "transport/tiny")]
+    )  # fmt: skip
+    assert code == 0
+    (policy,) = list((root / "runs").glob("*/*/policy"))
+    reference = tracking.read_run_reference(policy)
+    assert reference is not None and reference.tracking_uri == uri
+    return {"uri": uri, "run_id": reference.run_id, "policy": policy, "root": root}
+
+
+def test_fit_records_config_tags_metrics_and_artifacts(tracked_fit: dict, synthetic_shards: Path) -> None:
+    client = MlflowClient(tracked_fit["uri"])
+    run = client.get_run(tracked_fit["run_id"])
+    params, tags, metrics = run.data.params, run.data.tags, run.data.metrics
+    assert params["model/class_path"] == "cage.policies.CAGE"
+    assert params["model/init_args/token_dim"] == "32"  # the tiny config won over transport.yaml
+    assert params["data/batch_size"] == "4"
+    assert tags["cage.policy"] == "CAGE" and tags["cage.experiment"] == "transport/tiny"
+    assert tags["cage.configs"].split(",")[-1].endswith("tiny_cage.yaml")
+    manifest = json.loads((synthetic_shards / "manifest.json").read_text())
+    assert tags["cage.data_manifest_sha256"] == tracking.manifest_sha256(manifest)
+    assert len(tags["cage.git_commit"]) == 40 and tags["cage.git_dirty"] in ("true", "false")
+    for name in ("train/loss", "val/loss", "train/lr", "train/samples_per_sec"):
+        assert name in metrics, name
+    assert metrics["train/samples_per_sec"] > 0
+    files = artifact_paths(client, run.info.run_id)
+    assert {"config.yaml", "policy/model.safetensors", "policy/tracking.json", "policy/config.json"} <= files
+    assert any(f.endswith(".ckpt") for f in files), f"checkpoints are artifacts too: {sorted(files)}"
+
+
+def test_exported_policy_is_registered_with_last_and_best_aliases(tracked_fit: dict) -> None:
+    client = MlflowClient(tracked_fit["uri"])
+    name = tracking.registered_model_name("transport/tiny")
+    assert name == "transport.tiny"
+    for alias in (tracking.LAST_ALIAS, tracking.BEST_ALIAS):
+        version = client.get_model_version_by_alias(name, alias)
+        assert version.run_id == tracked_fit["run_id"]
+        assert version.source == f"runs:/{tracked_fit['run_id']}/policy"
+    val_loss = client.get_run(tracked_fit["run_id"]).data.metrics["val/loss"]
+    assert float(version.tags[tracking.VAL_LOSS_TAG]) == pytest.approx(val_loss)
+
+
+def test_best_alias_follows_the_lowest_validation_loss(tmp_path: Path) -> None:
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    client = MlflowClient(uri)
+    experiment = client.create_experiment("aliases")
+    (tmp_path / "policy").mkdir()
+    (tmp_path / "policy" / "config.json").write_text("{}")
+    best = []
+    for loss in (0.5, 0.7, 0.3, None):
+        run_id = client.create_run(experiment).info.run_id
+        client.log_artifacts(run_id, str(tmp_path / "policy"), artifact_path="policy")
+        version = tracking.register_policy(tracking.RunReference(uri, run_id), "m", val_loss=loss)
+        best.append(str(client.get_model_version_by_alias("m", tracking.BEST_ALIAS).version))
+        assert str(client.get_model_version_by_alias("m", tracking.LAST_ALIAS).version) == version
+    assert best == ["1", "1", "3", "3"]
+
+
+def test_evaluate_records_results_on_the_policy_run(tracked_fit: dict, tmp_path: Path, capsys) -> None:
+    """`cage evaluate --ckpt models:/...@best` downloads the policy and logs onto the run that trained it."""
+    code = main(
+        ["evaluate", "--ckpt", "models:/transport.tiny@best", "--tracking_uri", tracked_fit["uri"],
+         "--task", "transport", "--trials", "1", "--max_steps", "4", "--level_names", "[L0, L2]",
+         "--video", "false", "--out", str(tmp_path / "evaluation")]
+    )  # fmt: skip
+    assert code == 0
+    client = MlflowClient(tracked_fit["uri"])
+    run = client.get_run(tracked_fit["run_id"])
+    results = json.loads((tmp_path / "evaluation" / "results.json").read_text())
+    for level in ("L0", "L2"):
+        for stage in ("reach", "grasp", "drop"):
+            key = f"eval/transport/{level}/{stage}"
+            assert run.data.metrics[key] == results["success_rate"][level][stage]
+    files = artifact_paths(client, run.info.run_id, "evaluation")
+    assert {"evaluation/transport/results.json", "evaluation/transport/results.csv",
+            "evaluation/transport/results.png", "evaluation/transport/positions.json"} <= files  # fmt: skip
+    assert tracked_fit["run_id"] in capsys.readouterr().out
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def test_unreachable_tracking_server_fails_before_training(
+    synthetic_shards: Path, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    uri = f"http://127.0.0.1:{free_port()}"  # nothing listens there
+    code = main(
+        ["fit", "--config", TRANSPORT, "--config", TINY, "--data.shards", str(synthetic_shards),
+         "--trainer.max_epochs", "1", "--trainer.default_root_dir", str(tmp_path / "runs"),
+         "--trainer.logger", logger_arg(uri, "unreachable")]
+    )  # fmt: skip
+    assert code == 2
+    error = capsys.readouterr().err
+    assert "unreachable" in error and uri in error and "Nothing was run" in error
+    assert not (tmp_path / "runs").exists() or not list((tmp_path / "runs").rglob("*.ckpt"))
+
+
+def test_default_store_is_a_sqlite_file_in_the_working_directory(monkeypatch, tmp_path: Path) -> None:
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    monkeypatch.chdir(tmp_path)
+    assert tracking.default_tracking_uri() == f"sqlite:///{tmp_path / 'mlflow.db'}"
+    tracking.check_tracking_uri(tracking.default_tracking_uri())  # no server needed
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", "http://127.0.0.1:1")
+    assert tracking.default_tracking_uri() == "http://127.0.0.1:1"
+    with pytest.raises(tracking.TrackingError, match="unreachable"):
+        tracking.check_tracking_uri("http://127.0.0.1:1", timeout=2)
+
+
+def test_config_flattening_keeps_every_leaf() -> None:
+    flat = tracking.flatten_params(
+        {"model": {"init_args": {"cameras": ["fixed", "in_hand"], "lr": 1e-4}},
+         "trainer": {"callbacks": [{"class_path": "A", "init_args": {"x": 1}}]}}
+    )  # fmt: skip
+    assert flat == {
+        "model/init_args/cameras": "['fixed', 'in_hand']",
+        "model/init_args/lr": "0.0001",
+        "trainer/callbacks/0/class_path": "A",
+        "trainer/callbacks/0/init_args/x": "1",
+    }

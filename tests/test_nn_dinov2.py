@@ -116,6 +116,14 @@ def test_only_lora_and_projections_train_and_every_camera_gets_gradients():
     assert all(p.grad is None for name, p in named.items() if name not in trainable)
 
 
+def test_a_trained_base_gets_gradients_from_every_camera_and_keeps_them_trainable():
+    encoder = tiny_encoder(train_backbone=True).train()
+    base_q = encoder.backbone.get_base_model().encoder.layer[0].attention.q_proj.base_layer.weight
+    encoder(random_images()).square().mean().backward()
+    assert all(p.requires_grad for p in encoder.parameters())  # switching adapters froze nothing
+    assert base_q.grad is not None and base_q.grad.abs().sum() > 0
+
+
 def test_one_base_serves_every_camera_and_adapters_differ():
     encoder = tiny_encoder().eval()
     # The same projection for both cameras, so that only the adapters can make their outputs differ.

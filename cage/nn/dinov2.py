@@ -78,6 +78,8 @@ class DINOv2Encoder(nn.Module):
         lora_alpha: LoRA alpha (16 in CAGE; with rsLoRA the scale is alpha / sqrt(r) = 4).
         lora_dropout: Dropout on the LoRA input (0.1 in CAGE).
         use_rslora: Rank-stabilized scaling alpha / sqrt(r) instead of alpha / r.
+        train_backbone: Train the shared base too (CAGE freezes it). For a random-init base, which has
+            no pretrained features to keep (the CPU presets: no weights can be downloaded there).
     """
 
     def __init__(
@@ -90,6 +92,7 @@ class DINOv2Encoder(nn.Module):
         lora_alpha: int = 16,
         lora_dropout: float = 0.1,
         use_rslora: bool = True,
+        train_backbone: bool = False,
     ):
         super().__init__()
         cameras = tuple(cameras)
@@ -122,6 +125,9 @@ class DINOv2Encoder(nn.Module):
         # peft leaves only the active adapter trainable; every camera's adapter must be.
         for parameter in self._lora_parameters():
             parameter.requires_grad_(True)
+        if train_backbone:
+            # The shared base learns too (one copy, every camera's gradients); LoRA stays per camera.
+            self.backbone.requires_grad_(True)
         # Filled by merge_adapters(): one plain Dinov2Model per camera, LoRA merged into its weights.
         self.merged_backbones: nn.ModuleDict | None = None
 
@@ -170,8 +176,8 @@ class DINOv2Encoder(nn.Module):
         # peft's set_adapter makes the activated adapter trainable and sets requires_grad=False on every
         # other adapter. Switching cameras mid-forward would then freeze the adapters already used, and
         # autograd drops gradients of leaves that no longer require grad at backward time: only the last
-        # camera would train. Restore every LoRA parameter's flag right after switching.
-        flags = [(p, p.requires_grad) for p in self._lora_parameters()]
+        # camera would train. Restore every parameter's flag right after switching (a trained base too).
+        flags = [(p, p.requires_grad) for p in self.backbone.parameters()]
         self.backbone.set_adapter(camera)
         for parameter, requires_grad in flags:
             parameter.requires_grad_(requires_grad)

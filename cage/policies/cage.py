@@ -65,6 +65,7 @@ class CAGE(DiffusionPolicy):
         lora_rank: LoRA rank on DINOv2's q/k/v projections (one adapter per camera).
         lora_alpha: LoRA alpha (rsLoRA scaling alpha / sqrt(rank)).
         lora_dropout: LoRA dropout.
+        train_backbone: train DINOv2's shared base too (the paper freezes it; for random-init bases).
         resnet: ResNet of the "resnet" encoder ("resnet18" / "resnet34" / "resnet50"; DP in CAGE: 50).
         perceiver_layers: causal self-attention blocks after the cross-attention block.
         perceiver_heads: attention heads in the perceiver.
@@ -94,6 +95,7 @@ class CAGE(DiffusionPolicy):
         lora_rank: int = 16,
         lora_alpha: int = 16,
         lora_dropout: float = 0.1,
+        train_backbone: bool = False,
         resnet: ResNetName = "resnet50",
         perceiver_layers: int = 4,
         perceiver_heads: int = 8,
@@ -134,6 +136,7 @@ class CAGE(DiffusionPolicy):
                 lora_rank=lora_rank,
                 lora_alpha=lora_alpha,
                 lora_dropout=lora_dropout,
+                train_backbone=train_backbone,
             )
         else:
             self.encoder = ResNetEncoder(self.cameras, resnet=resnet, out_dim=token_dim)

@@ -10,7 +10,7 @@ paper:
   data: {episodes: 50, image_size: 224}
 
 cpu:
-  description: the CPU presets (small models, 128 px data), about 25 minutes of training per member on 2 cores
+  description: the CPU presets (small models, 128 px data), 30-40 minutes of training per member on 2 cores
   configs:
     cage: [experiments/presets/cpu.yaml]
     dp: [experiments/presets/cpu_dp.yaml]

@@ -126,10 +126,8 @@ class TrackedConfig(SaveConfigCallback):
         client, run_id = logger.experiment, logger.run_id
         config = self.config.clone().as_dict()
         config_files = [str(f) for f in config.pop("config", None) or []]
-        reference = tracking.RunReference(logger._tracking_uri, run_id)
-        tracking.log_params(
-            reference, tracking.flatten_params({k: config[k] for k in RECORDED_KEYS if k in config})
-        )
+        recorded = {k: config[k] for k in RECORDED_KEYS if k in config}
+        tracking.log_params(client, run_id, tracking.flatten_params(recorded))
         client.log_artifact(run_id, str(path))
         existing = client.get_run(run_id).data.tags
         tags = {
@@ -167,7 +165,6 @@ class ExportPolicy(Callback):
         self.dirname = dirname
         self.register = register
         self.export_dir: Path | None = None
-        self.model_version: tuple[str, str] | None = None
 
     def on_fit_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
         if trainer.fast_dev_run or not trainer.is_global_zero:
@@ -195,7 +192,6 @@ class ExportPolicy(Callback):
             version = tracking.register_policy(
                 reference, name, self.dirname, None if val_loss is None else float(val_loss)
             )
-            self.model_version = (name, version)
             rank_zero_info(f"Registered model {name} version {version} (models:/{name}/{version})")
         rank_zero_info(
             f"MLflow run {reference.run_id} (experiment {reference.experiment_id}) "

@@ -149,6 +149,7 @@ def evaluate_main(argv: list[str]) -> int:
 
     from cage import tracking
     from cage.evaluation import evaluate, format_table
+    from cage.utils import safe_file_name
 
     parser = ArgumentParser(prog="cage evaluate", description="Closed-loop evaluation in cage.sim per level.")
     parser.add_argument(
@@ -168,12 +169,8 @@ def evaluate_main(argv: list[str]) -> int:
     options = parser.parse_args(argv).as_dict()
     ckpt, track, uri = options.pop("ckpt"), options.pop("track"), options.pop("tracking_uri")
     if options["out"] is None and ckpt.startswith(("runs:/", "models:/")):
-        options["out"] = str(
-            Path("outputs")
-            / "evaluation"
-            / tracking.metric_key(ckpt.split(":/", 1)[1]).replace("/", "-")
-            / options["task"]
-        )
+        name = safe_file_name(ckpt.split(":/", 1)[1].replace("/", "-"))
+        options["out"] = str(Path("outputs") / "evaluation" / name / options["task"])
     with tracking.resolve_policy(ckpt, uri) as (folder, run):
         if track and run is not None:
             tracking.check_tracking_uri(run.tracking_uri)  # before the rollouts, not after

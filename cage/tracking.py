@@ -149,14 +149,13 @@ def flatten_params(config: Any, prefix: str = "") -> dict[str, str]:
     return flat
 
 
-def log_params(reference: RunReference, params: Mapping[str, str]) -> None:
-    """Log parameters in batches, values cut to MLflow's 6000 characters."""
+def log_params(client, run_id: str, params: Mapping[str, str]) -> None:
+    """Log parameters with ``client`` in batches, values cut to MLflow's 6000 characters."""
     from mlflow.entities import Param
 
     batch = [Param(k[:250], v[:6000]) for k, v in params.items()]
-    client = reference.client()
     for start in range(0, len(batch), 100):  # MLflow's limit per batch
-        client.log_batch(reference.run_id, params=batch[start : start + 100])
+        client.log_batch(run_id, params=batch[start : start + 100])
 
 
 def manifest_sha256(manifest: Mapping[str, Any]) -> str:

@@ -5,8 +5,6 @@ from __future__ import annotations
 import csv
 import io
 import json
-import os
-import re
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -15,6 +13,7 @@ from cage.evaluation import plots
 from cage.evaluation.media import compose, encode_video
 from cage.evaluation.positions import to_json
 from cage.evaluation.records import TrialRecord, VideoFrame
+from cage.utils import safe_file_name, write_atomic
 
 CONTROL_HZ = 10  # the simulator's control rate (one env.step = 0.1 s)
 
@@ -25,15 +24,15 @@ def write_report(
     """Write every artifact atomically, ``results.json`` last (its presence means a complete report)."""
     out.mkdir(parents=True, exist_ok=True)
     for level, (data, suffix) in videos.items():
-        relative = f"videos/{_file_name(level)}{suffix}"
+        relative = f"videos/{safe_file_name(level)}{suffix}"
         (out / "videos").mkdir(exist_ok=True)
-        _write_atomic(out / relative, data)
+        write_atomic(out / relative, data)
         results["artifacts"]["videos"][level] = relative
-    _write_atomic(out / "positions.json", to_json(positions).encode())
-    _write_atomic(out / "positions.png", plots.plot_positions(positions))
-    _write_atomic(out / "results.csv", results_csv(results).encode())
-    _write_atomic(out / "results.png", plots.plot_results(results))
-    _write_atomic(out / "results.json", (json.dumps(results, indent=2) + "\n").encode())
+    write_atomic(out / "positions.json", to_json(positions).encode())
+    write_atomic(out / "positions.png", plots.plot_positions(positions))
+    write_atomic(out / "results.csv", results_csv(results).encode())
+    write_atomic(out / "results.png", plots.plot_results(results))
+    write_atomic(out / "results.json", (json.dumps(results, indent=2) + "\n").encode())
 
 
 def results_csv(results: Mapping[str, Any]) -> str:
@@ -80,16 +79,3 @@ def level_video(
 
 def _cell(value: float | None) -> str:
     return "" if value is None else f"{value:.4f}"
-
-
-def _file_name(level: str) -> str:
-    return re.sub(r"[^A-Za-z0-9_.-]", "_", level)
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        tmp.write_bytes(data)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import csv
 import io
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -24,6 +23,7 @@ from cage.study.runner import (
     find_parent,
     member_runs,
 )
+from cage.utils import write_atomic
 
 REPORT_FILES = ("table.md", "table.csv", "table.png")
 
@@ -190,9 +190,7 @@ def report_study(
         "table.png": to_figure(tables, title),
     }
     for filename, data in files.items():
-        tmp = folder / f".{filename}.{os.getpid()}.tmp"
-        tmp.write_bytes(data)
-        os.replace(tmp, folder / filename)
+        write_atomic(folder / filename, data)
     client.log_artifacts(parent.info.run_id, str(folder), artifact_path="report")
     missing = [
         m for m in parent.data.tags.get(MEMBERS, "").split(",") if m and not any(m in t.cells for t in tables)

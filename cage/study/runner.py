@@ -9,13 +9,13 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 from cage import tracking
 from cage.study.registry import Member, Preset, Registry, Study, load_registry
+from cage.utils import safe_file_name
 
 ROLE, STUDY, PRESET, MEMBER, STATUS, FINGERPRINT = (
     f"{tracking.TAG}{k}" for k in ("role", "study", "preset", "member", "status", "fingerprint")
@@ -179,7 +179,7 @@ def _run_member(
         },
     )  # fmt: skip
     run_id = run.info.run_id
-    folder = out / study.name / preset.name / re.sub(r"[^A-Za-z0-9_.-]", "_", exp.name)
+    folder = out / study.name / preset.name / safe_file_name(exp.name)
     print(f"[{study.name}] {exp.name}: training (run {run_id})")
     logger = {
         "class_path": "lightning.pytorch.loggers.MLFlowLogger",
@@ -221,7 +221,7 @@ def _run_member(
 
 def ensure_data(task: str, preset: Preset, data_root: Path) -> Path:
     """``<data_root>/<preset>/<task>``: generated on first use, checked against the preset afterwards."""
-    from cage.data.manifest import MANIFEST_NAME
+    from cage.data.manifest import MANIFEST_NAME, load_manifest
 
     folder = data_root / preset.name / task
     manifest_path = folder / MANIFEST_NAME
@@ -232,7 +232,7 @@ def ensure_data(task: str, preset: Preset, data_root: Path) -> Path:
         print(f"generating {preset.episodes} {task} demonstrations at {preset.image_size} px into {folder}")
         generate(task, preset.episodes, str(folder), workers=workers, image_size=preset.image_size)
         return folder
-    manifest = json.loads(manifest_path.read_text())
+    manifest = load_manifest(manifest_path)
     size = manifest["cameras"]["fixed"]["height"]
     if manifest["num_episodes"] != preset.episodes or size != preset.image_size:
         raise StudyError(

@@ -10,12 +10,11 @@ paper:
   data: {episodes: 50, image_size: 224}
 
 cpu:
-  description: the CPU presets (small models, 128 px data), 30-40 minutes of training per member on 2 cores
+  description: the CPU presets (small models, 128 px data), about an hour of training per member on 2 cores
   configs:
     cage: [experiments/presets/cpu.yaml]
     dp: [experiments/presets/cpu_dp.yaml]
     rise_lite: [experiments/presets/cpu_rise_lite.yaml]
-  args: [--trainer.max_epochs=12]
   data: {episodes: 50, image_size: 128}
 
 smoke:

@@ -96,6 +96,21 @@ def test_absolute_encoding_maps_the_box_to_unit_range():
     assert torch.allclose(encoded[0, 1, [0, 1, 2, 9]], torch.ones(4))
 
 
+def test_relative_moves_within_the_box_stay_in_unit_range():
+    # DDIM clips its clean-sample estimates to [-1, 1]: a relative chunk must never need more.
+    codec = ActionCodec("relative", LOW, HIGH, WIDTH_MAX)
+    identity6d = [1.0, 0, 0, 0, 1, 0]
+    reference, _ = pose10_to_matrix(torch.tensor([[*LOW, *identity6d, 0.0]]))
+    across = codec.encode(torch.tensor([[[*HIGH, *identity6d, 0.0]]]), reference)
+    assert torch.allclose(across[0, 0, :3], torch.ones(3))  # corner to corner is 1 per axis
+    generator = torch.Generator().manual_seed(5)
+    low, high = torch.tensor(LOW), torch.tensor(HIGH)
+    points = low + (high - low) * torch.rand(64, 2, 3, generator=generator)
+    poses = torch.cat([points, torch.tensor(identity6d).expand(64, 2, 6), torch.zeros(64, 2, 1)], -1)
+    reference, _ = pose10_to_matrix(poses[:, 0])
+    assert codec.encode(poses[:, 1:], reference)[..., :3].abs().max() <= 1.0
+
+
 def test_codec_rejects_bad_input():
     codec = ActionCodec("relative", LOW, HIGH, WIDTH_MAX)
     with pytest.raises(ValueError, match="reference"):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
@@ -16,7 +17,7 @@ from tests.conftest import assert_same_bounds
 TINY_BACKBONE = {"hidden_size": 32, "num_hidden_layers": 2, "num_attention_heads": 2, "image_size": 28}
 
 
-def tiny_cage(**overrides) -> CAGE:
+def tiny_cage(cls: type[CAGE] = CAGE, **overrides) -> CAGE:
     kwargs = dict(
         image_size=28,
         resize_size=32,
@@ -33,7 +34,7 @@ def tiny_cage(**overrides) -> CAGE:
         num_inference_steps=4,
     )
     kwargs.update(overrides)
-    return CAGE(**kwargs)
+    return cls(**kwargs)
 
 
 def batch_for(policy: CAGE, batch_size: int = 2) -> dict:
@@ -123,3 +124,16 @@ def test_pretrained_base_is_referenced_not_copied(tmp_path: Path) -> None:
 def test_bad_export_folder_is_a_clear_error(tmp_path: Path) -> None:
     with pytest.raises(FileNotFoundError, match="config.json"):
         DiffusionPolicy.from_pretrained(tmp_path)
+
+
+def test_folder_with_another_normalization_is_refused(tmp_path: Path) -> None:
+    """A normalizer.json without the relative scale (older exports) or disagreeing with it is an error."""
+    tiny_cage().save_pretrained(tmp_path / "policy")
+    path = tmp_path / "policy" / "normalizer.json"
+    normalizer = json.loads(path.read_text())
+    path.write_text(json.dumps({**normalizer, "xyz_scale": [2 * v for v in normalizer["xyz_scale"]]}))
+    with pytest.raises(ValueError, match=r"normalizer.json: field 'xyz_scale'"):
+        DiffusionPolicy.from_pretrained(tmp_path / "policy")
+    path.write_text(json.dumps({k: v for k, v in normalizer.items() if k != "xyz_scale"}))
+    with pytest.raises(ValueError, match=r"normalizer.json: no field 'xyz_scale'"):
+        DiffusionPolicy.from_pretrained(tmp_path / "policy")

@@ -84,9 +84,11 @@ class ActionCodec(nn.Module):
 
     - ``absolute``: xyz is mapped from the workspace box to [-1, 1] per axis.
     - ``relative``: each pose becomes ``inv(reference) @ pose`` with the reference the TCP pose at the
-      last observation; the relative xyz is scaled by the same per-axis factor ``2 / (high - low)``
-      (no shift). The official code applies the relative transform to xyz already squashed to [0, 1];
-      we transform metric coordinates and scale afterwards, so the rotation acts on true geometry.
+      last observation; the relative xyz is divided per axis by the box's extent ``high - low`` (no
+      shift), so a move across the whole box is 1: relative chunks of poses inside the box stay within
+      [-1, 1], the range DDIM's ``clip_sample`` keeps. That is the official code's scale (it applies the
+      relative transform to xyz already squashed to [0, 1]); we transform metric coordinates and scale
+      afterwards, so the rotation acts on true geometry.
     - rot6d is left as it is (already in [-1, 1]); width is always absolute, ``2 * w / width_max - 1``.
 
     No clipping, as in the official code: poses outside the box map outside [-1, 1].
@@ -128,16 +130,23 @@ class ActionCodec(nn.Module):
         self.width_max.fill_(width_max)
 
     def bounds(self) -> dict[str, list[float] | float]:
-        """The bounds as plain numbers (for manifests and exported policies)."""
+        """The bounds as plain numbers (for manifests and exported policies).
+
+        ``xyz_scale`` (normalized units per metre, per axis) is derived, not a setting: it spells the
+        normalization out for other tools and lets a loader refuse a folder written with another one.
+        """
         return {
             "representation": self.representation,
             "workspace_low": self.workspace_low.tolist(),
             "workspace_high": self.workspace_high.tolist(),
             "width_max": float(self.width_max),
+            "xyz_scale": self._scale().tolist(),
         }
 
     def _scale(self) -> torch.Tensor:
-        return 2.0 / (self.workspace_high - self.workspace_low)
+        """Normalized units per metre of xyz: [low, high] -> [-1, 1] absolute, a box extent -> 1 relative."""
+        extent = self.workspace_high - self.workspace_low
+        return (2.0 if self.representation == "absolute" else 1.0) / extent
 
     def encode(self, pose10: torch.Tensor, reference: torch.Tensor | None = None) -> torch.Tensor:
         """Robot-frame poses -> normalized.

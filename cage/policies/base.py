@@ -374,6 +374,7 @@ class DiffusionPolicy(pl.LightningModule):
                 f"{folder / WEIGHTS_NAME}: weights do not match {config['class_path']}: "
                 f"missing {sorted(missing)[:5]}, unexpected {sorted(unexpected)[:5]}"
             )
+        _check_normalizer(folder / NORMALIZER_NAME, policy.action_codec.bounds())
         manifest_path = folder / MANIFEST_NAME
         if manifest_path.is_file():
             policy.data_manifest = json.loads(manifest_path.read_text())
@@ -382,6 +383,25 @@ class DiffusionPolicy(pl.LightningModule):
             policy.eval()
             policy.prepare_for_inference()
         return policy
+
+
+def _check_normalizer(path: Path, bounds: dict[str, Any]) -> None:
+    """The folder's normalizer.json must describe the normalization this code applies to its weights."""
+    if not path.is_file():
+        return
+    written = json.loads(path.read_text())
+    if "xyz_scale" not in written:
+        if bounds["representation"] == "absolute":
+            return  # absolute xyz was always mapped box -> [-1, 1]
+        raise ValueError(
+            f"{path}: no field 'xyz_scale': exported by an older cage whose relative actions were scaled "
+            f"2x larger; its actions would decode wrongly here. Retrain, or decode with that version."
+        )
+    if not torch.allclose(torch.tensor(written["xyz_scale"]), torch.tensor(bounds["xyz_scale"]), rtol=1e-5):
+        raise ValueError(
+            f"{path}: field 'xyz_scale' is {written['xyz_scale']}, but the weights' bounds give "
+            f"{bounds['xyz_scale']}: the folder's files disagree"
+        )
 
 
 def _jsonable(value: Any) -> Any:

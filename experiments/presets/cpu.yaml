@@ -8,12 +8,13 @@ trainer:
   accelerator: cpu
   devices: 1
   precision: 32-true
-  max_epochs: 20
+  max_epochs: 25
   check_val_every_n_epoch: 5
   log_every_n_steps: 5
 data:
   batch_size: 16
-  num_workers: 1
+  # On 2 cores a loader process competes with training for them: loading inline was ~20 % faster.
+  num_workers: 0
 model:
   init_args:
     image_size: 84
@@ -33,5 +34,7 @@ model:
     unet_down_dims: [64, 128, 256]
     unet_heads: 4
     unet_step_embed_dim: 128
-    lr: 3.0e-4
+    # 1e-3, not the paper's 1e-4: small models from scratch, a one-hour budget (train loss after 300
+    # steps: 0.06 at 1e-3, 0.115 at 3e-4).
+    lr: 1.0e-3
     warmup_steps: 50

@@ -7,12 +7,12 @@ trainer:
   accelerator: cpu
   devices: 1
   precision: 32-true
-  max_epochs: 20
+  max_epochs: 25
   check_val_every_n_epoch: 5
   log_every_n_steps: 5
 data:
   batch_size: 16
-  num_workers: 1
+  num_workers: 0
 model:
   init_args:
     image_size: 64

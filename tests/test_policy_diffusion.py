@@ -3,7 +3,7 @@
 A policy whose noise prediction is exact (computed from the demonstrated chunk) must have zero loss and
 must sample the demonstrated chunk back, decoded to the robot frame. A mismatch between the training noise
 and the sampler (schedule, timesteps, prediction type, clipping of out-of-range targets, codec frames)
-fails here, whereas a learned model would only be a little worse.
+fails here exactly, where a trained model would only look a little worse.
 """
 
 from __future__ import annotations

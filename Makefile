@@ -23,7 +23,7 @@ test: install
 
 # The main job on the built-in simulated benchmark: 50 scripted Transport demonstrations, the CPU preset
 # of CAGE trained on them, closed-loop evaluation at L0, L1 (background, object, camera) and L2.
-DEMO_EPOCHS ?= 25
+DEMO_EPOCHS ?= 22
 demo: install
 	$(CAGE) data generate --task transport --episodes 50 --workers 2 --image_size 128 \
 		--out $(DEMO_DIR)/shards --overwrite true

@@ -42,7 +42,12 @@ def test_paper_configuration_has_the_official_trainable_count(capsys: pytest.Cap
 
 def test_describe_works_for_the_cpu_preset_and_prints_a_table(capsys: pytest.CaptureFixture) -> None:
     report = describe_json(capsys, TRANSPORT, CPU_PRESET)
-    assert 0 < report["trainable"] < report["total"] < PAPER_TRAINABLE
+    assert 0 < report["trainable"] < PAPER_TRAINABLE
+    # Its DINOv2 has random weights (nothing to download): the base trains with the adapters, or
+    # LoRA would only adapt meaningless features.
+    encoder = report["components"]["encoder"]
+    assert encoder["trainable"] == encoder["total"] > 0
+    assert report["trainable"] == report["total"]
     main(["describe", "--config", TRANSPORT])
     table = capsys.readouterr().out
     assert "115,339,530" in table and "perceiver" in table

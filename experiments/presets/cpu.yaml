@@ -8,8 +8,9 @@ trainer:
   accelerator: cpu
   devices: 1
   precision: 32-true
-  max_epochs: 25
-  check_val_every_n_epoch: 5
+  # 22 epochs of the 50-demo set (5,544 steps) fit the one-hour budget: 54 minutes measured on 2 cores.
+  max_epochs: 22
+  check_val_every_n_epoch: 11
   log_every_n_steps: 5
 data:
   batch_size: 16
@@ -25,6 +26,9 @@ model:
       num_hidden_layers: 4
       num_attention_heads: 3
       image_size: 84
+    # No pretrained weights here: a frozen random base would leave LoRA adapting features that mean
+    # nothing (61,696 trainable encoder weights of 570,304), so the whole tiny DINOv2 trains.
+    train_backbone: true
     token_dim: 128
     lora_rank: 8
     lora_alpha: 8

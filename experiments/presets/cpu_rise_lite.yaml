@@ -7,8 +7,8 @@ trainer:
   accelerator: cpu
   devices: 1
   precision: 32-true
-  max_epochs: 25
-  check_val_every_n_epoch: 5
+  max_epochs: 22
+  check_val_every_n_epoch: 11
   log_every_n_steps: 5
 data:
   batch_size: 16

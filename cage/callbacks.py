@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -166,17 +167,28 @@ class ExportPolicy(Callback):
         self.register = register
         self.export_dir: Path | None = None
 
+    def on_save_checkpoint(
+        self, trainer: pl.Trainer, pl_module: pl.LightningModule, checkpoint: dict
+    ) -> None:
+        # So that `cage export` of any checkpoint records its evaluations on this run.
+        if (reference := _run_reference(trainer)) is not None:
+            checkpoint[tracking.CHECKPOINT_RUN_KEY] = asdict(reference)
+
     def on_fit_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
         if trainer.fast_dev_run or not trainer.is_global_zero:
             return
         run_dir = run_directory(trainer)
         config = run_dir / CONFIG_FILENAME
-        extra = {CONFIG_FILENAME: config.read_text()} if config.is_file() else None
+        averaged = any(isinstance(c, WeightAveraging) for c in trainer.callbacks)
+        weights = "average" if averaged else "current"
+        state = tracking.training_state_text(trainer.global_step, trainer.current_epoch, weights, None)
+        extra = {tracking.TRAINING_STATE: state}
+        if config.is_file():
+            extra[CONFIG_FILENAME] = config.read_text()
         logger = trainer.logger
-        reference = None
-        if isinstance(logger, MLFlowLogger):
-            reference = tracking.RunReference(logger._tracking_uri, logger.run_id, str(logger.experiment_id))
-            extra = {**(extra or {}), tracking.RUN_REFERENCE: tracking.run_reference_text(reference)}
+        reference = _run_reference(trainer)
+        if reference is not None:
+            extra[tracking.RUN_REFERENCE] = tracking.run_reference_text(reference)
         self.export_dir = pl_module.save_pretrained(run_dir / self.dirname, extra_files=extra)
         rank_zero_info(f"Exported policy: {self.export_dir}")
         if reference is None:
@@ -197,3 +209,11 @@ class ExportPolicy(Callback):
             f"MLflow run {reference.run_id} (experiment {reference.experiment_id}) "
             f"at {reference.tracking_uri}"
         )
+
+
+def _run_reference(trainer: pl.Trainer) -> tracking.RunReference | None:
+    """The MLflow run of a fit; None when it is not tracked."""
+    logger = trainer.logger
+    if not isinstance(logger, MLFlowLogger):
+        return None
+    return tracking.RunReference(logger._tracking_uri, logger.run_id, str(logger.experiment_id))

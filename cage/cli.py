@@ -7,9 +7,14 @@
 - ``cage data synthetic --out DIR --episodes N``: a small synthetic shard set.
 - ``cage data generate --task transport --episodes 50 --out DIR [--workers 2]``: scripted expert
   demonstrations in the simulator's training scene (`cage.data.sources.sim`).
+- ``cage data positions --shards DIR --out FILE [--split train]``: the demonstrations' initial layouts,
+  for ``cage evaluate --positions FILE``.
+- ``cage export --ckpt RUN/checkpoints/last.ckpt [--out DIR]``: a training checkpoint as a policy folder
+  (`cage.policies.checkpoint`), to evaluate any point of a run.
 - ``cage evaluate --ckpt POLICY --task transport [--levels default] [--trials 15] --out DIR``: closed-loop
   evaluation in the simulator, stage-wise success per generalization level (`cage.evaluation`); the
-  results are recorded on the policy's MLflow run. POLICY: a folder, ``runs:/...`` or ``models:/...``.
+  results are recorded on the policy's MLflow run, at the training step of its weights. POLICY: a
+  folder, ``runs:/...`` or ``models:/...``.
 - ``cage study list | run NAME [--preset smoke|cpu|paper] | report NAME``: the experiment registry's
   studies (`cage.study`), as nested MLflow runs, and their tables rebuilt from MLflow.
 """
@@ -35,7 +40,9 @@ from cage.tracking import check_tracking_uri, default_tracking_uri
 
 EXTRA_COMMANDS = {
     "describe": "parameter counts of the configured policy (offline, meta device)",
-    "data": "write data sets: `cage data {synthetic,generate} --out DIR --episodes N` (generate: --task)",
+    "data": "write data sets: `cage data {synthetic,generate} --out DIR --episodes N` (generate: --task); "
+    "`cage data positions --shards DIR --out FILE`: the demonstrations' starts",
+    "export": "a training checkpoint as a policy folder: `cage export --ckpt RUN/checkpoints/last.ckpt`",
     "evaluate": "closed-loop evaluation in cage.sim: `cage evaluate --ckpt POLICY --task transport`",
     "study": "registry studies: `cage study list | run NAME [--preset smoke|cpu|paper] | report NAME`",
 }
@@ -136,10 +143,23 @@ def data_main(argv: list[str]) -> int:
 
     from cage.data.sources.sim import generate
     from cage.data.sources.synthetic import write_synthetic
+    from cage.evaluation.positions import demo_positions
 
-    result = CLI({"synthetic": write_synthetic, "generate": generate}, args=argv, as_positional=False)
+    commands = {"synthetic": write_synthetic, "generate": generate, "positions": demo_positions}
+    result = CLI(commands, args=argv, as_positional=False)
     if result is not None:
         print(result)
+    return 0
+
+
+def export_main(argv: list[str]) -> int:
+    """``cage export --ckpt FILE.ckpt [--out DIR] [--weights average|current] [--shards DIR]``."""
+    from jsonargparse import CLI
+
+    from cage.policies.checkpoint import export_checkpoint
+
+    folder = CLI(export_checkpoint, args=argv, as_positional=False, prog="cage export")
+    print(f"Exported policy: {folder}")
     return 0
 
 
@@ -174,13 +194,14 @@ def evaluate_main(argv: list[str]) -> int:
     with tracking.resolve_policy(ckpt, uri) as (folder, run):
         if track and run is not None:
             tracking.check_tracking_uri(run.tracking_uri)  # before the rollouts, not after
+        state = tracking.read_training_state(folder)  # before the rollouts, and while the folder exists
         results = evaluate(folder, **options)
     print(format_table(results))
     if track and run is not None:
-        tracking.log_evaluation(run, results, Path(results["settings"]["out"]))
+        step = tracking.log_evaluation(run, results, Path(results["settings"]["out"]), state)
         print(
             f"Logged to MLflow run {run.run_id} at {run.tracking_uri} "
-            f"(metrics eval/{results['task']}/<level>/<stage>)"
+            f"(metrics eval/{results['task']}/<level>/<stage> at step {step})"
         )
     return 0
 
@@ -216,6 +237,8 @@ def _dispatch(argv: list[str] | None) -> int:
         return describe_main(argv[1:])
     if argv and argv[0] == "data":
         return data_main(argv[1:])
+    if argv and argv[0] == "export":
+        return export_main(argv[1:])
     if argv and argv[0] == "evaluate":
         return evaluate_main(argv[1:])
     if argv and argv[0] == "study":

@@ -26,6 +26,8 @@ from typing import Any
 
 TAG = "cage."
 RUN_REFERENCE = "tracking.json"
+TRAINING_STATE = "training.json"  # a policy folder's point of training (global step, epoch, checkpoint)
+CHECKPOINT_RUN_KEY = "cage_run_reference"  # the run, inside the checkpoints of a tracked fit
 # MLflow reserves the alias "latest" (``models:/<name>/latest`` already means the newest version).
 LAST_ALIAS, BEST_ALIAS = "last", "best"
 VAL_LOSS_TAG = "val_loss"
@@ -102,6 +104,30 @@ def read_run_reference(folder: Path) -> RunReference | None:
         return RunReference(**json.loads(path.read_text()))
     except (json.JSONDecodeError, TypeError) as error:
         raise TrackingError(f"{path}: not a run reference ({error})") from None
+
+
+def training_state_text(global_step: int, epoch: int, weights: str, checkpoint: str | None) -> str:
+    """The ``training.json`` of a policy folder: the point of training its weights come from."""
+    state = {
+        "global_step": int(global_step),
+        "epoch": int(epoch),
+        "weights": weights,
+        "checkpoint": checkpoint,
+    }
+    return json.dumps(state, indent=2) + "\n"
+
+
+def read_training_state(folder: Path) -> dict[str, Any] | None:
+    """A policy folder's ``training.json``; None for folders exported without one."""
+    path = Path(folder) / TRAINING_STATE
+    if not path.is_file():
+        return None
+    try:
+        state = json.loads(path.read_text())
+        state["global_step"] = int(state["global_step"])
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as error:
+        raise TrackingError(f"{path}: field 'global_step' is missing or not an integer ({error})") from None
+    return state
 
 
 # Run metadata --------------------------------------------------------------------------------------
@@ -263,14 +289,34 @@ def evaluation_metrics(results: Mapping[str, Any]) -> dict[str, float]:
     return metrics
 
 
-def log_evaluation(reference: RunReference, results: Mapping[str, Any], out: Path) -> None:
-    """Attach an evaluation report folder to a run: files under ``evaluation/<task>``, metrics by name."""
+def log_evaluation(
+    reference: RunReference, results: Mapping[str, Any], out: Path, training: Mapping[str, Any] | None = None
+) -> int:
+    """Attach an evaluation report folder to a run: metrics by name, files under ``evaluation/<task>``.
+
+    Args:
+        reference: the run that trained the policy.
+        results: the ``results.json`` document.
+        out: the report folder.
+        training: the policy folder's ``training.json`` (`read_training_state`). Its ``global_step``
+            is the metrics' step, so evaluations of a run's checkpoints plot as success over training;
+            a checkpoint's files go under ``evaluation/<task>/step-<N>``, the final policy's stay at
+            ``evaluation/<task>``.
+
+    Returns:
+        The step the metrics were logged at.
+    """
     from mlflow.entities import Metric
 
     check_tracking_uri(reference.tracking_uri)
+    step = int(training["global_step"]) if training else 0
+    artifact_path = f"evaluation/{results['task']}"
+    if training and training.get("checkpoint"):
+        artifact_path += f"/step-{step}"
     client = reference.client()
-    client.log_artifacts(reference.run_id, str(out), artifact_path=f"evaluation/{results['task']}")
+    client.log_artifacts(reference.run_id, str(out), artifact_path=artifact_path)
     now = int(time.time() * 1000)
-    metrics = [Metric(k, v, now, 0) for k, v in evaluation_metrics(results).items()]
+    metrics = [Metric(k, v, now, step) for k, v in evaluation_metrics(results).items()]
     for start in range(0, len(metrics), 500):  # MLflow's batch limit is 1000 metrics
         client.log_batch(reference.run_id, metrics=metrics[start : start + 500])
+    return step

@@ -9,6 +9,7 @@ import pytest
 
 from cage.cli import main
 from cage.evaluation import evaluate, generate_positions
+from cage.evaluation.positions import load_positions, recorded_positions_document, to_json
 from cage.sim import load_levels, task_spec
 from tests.test_policy_cage import tiny_cage
 
@@ -101,3 +102,35 @@ def test_the_baselines_run_in_the_simulator(name: str, tmp_path: Path) -> None:
                        video=False, out=tmp_path / "out")  # fmt: skip
     record = results["levels"]["L0"]["records"][0]
     assert results["policy"]["class"].endswith(name) and record["steps"] == 5 and record["predictions"] == 2
+
+
+def test_evaluation_starts_from_a_positions_file(policy_folder: Path, tmp_path: Path) -> None:
+    """`--positions FILE`: the trials start at the file's first layouts, not at the seeded ones."""
+    spec = task_spec("transport")
+    seeded = generate_positions(spec, 3, seed=7)
+    document = recorded_positions_document(spec, seeded, source={"test": "seed 7"})
+    path = tmp_path / "starts.json"
+    path.write_text(to_json(document))
+    results = evaluate(policy_folder, "transport", trials=2, out=tmp_path / "out", max_steps=2,
+                       level_names=["L0"], video=False, positions=path)  # fmt: skip
+    used = [r["position"] for r in results["levels"]["L0"]["records"]]
+    assert used == seeded[:2] and used != generate_positions(spec, 2, seed=0)
+    written = load_positions(tmp_path / "out" / "positions.json")
+    assert written["positions"] == seeded[:2] and written["source"] == {"test": "seed 7"}
+    assert results["settings"]["positions_file"] == str(path)
+
+
+def test_a_positions_file_that_does_not_fit_is_one_clear_error(policy_folder: Path, tmp_path: Path) -> None:
+    for name, task, n in (("short", "transport", 2), ("dumping", "dumping", 3)):
+        spec = task_spec(task)
+        document = recorded_positions_document(spec, generate_positions(spec, n), source={})
+        (tmp_path / f"{name}.json").write_text(to_json(document))
+    (tmp_path / "broken.json").write_text("{not json")
+    out = tmp_path / "out"
+    with pytest.raises(ValueError, match=r"short\.json: field 'positions' holds 2 layouts, 3 trials"):
+        evaluate(policy_folder, "transport", trials=3, out=out, positions=tmp_path / "short.json")
+    with pytest.raises(ValueError, match=r"dumping\.json: field 'task' is 'dumping'"):
+        evaluate(policy_folder, "transport", trials=2, out=out, positions=tmp_path / "dumping.json")
+    with pytest.raises(ValueError, match=r"broken\.json: unreadable"):
+        evaluate(policy_folder, "transport", trials=2, out=out, positions=tmp_path / "broken.json")
+    assert not out.exists()

@@ -1,4 +1,5 @@
-"""`cage data generate`: expert demonstrations from the simulator, written as shards that load back."""
+"""`cage data generate`: expert demonstrations from the simulator, written as shards that load back;
+`cage data positions`: their initial layouts as evaluation positions."""
 
 from __future__ import annotations
 
@@ -8,8 +9,10 @@ import numpy as np
 import pytest
 
 from cage.cli import main
+from cage.data.datamodule import split_episodes
 from cage.data.shards import iter_episodes, resolve_shards
 from cage.data.sources.sim import generate
+from cage.evaluation.positions import demo_positions, load_positions
 from cage.sim.experts import transport as transport_expert
 
 SIZE = 32
@@ -65,3 +68,36 @@ def test_failed_expert_episodes_are_not_kept(tmp_path: Path, monkeypatch: pytest
     with pytest.raises(RuntimeError, match="only 0 of 3 expert episodes succeeded"):
         generate("transport", episodes=1, out=str(tmp_path / "none"), image_size=SIZE)
     assert not (tmp_path / "none").exists(), "nothing half-written is left behind"
+
+
+def test_demo_positions_are_the_recorded_starts_split_like_the_data_module(
+    sim_shards: Path, tmp_path: Path
+) -> None:
+    """`cage data positions`: a positions file of the demonstrations' initial layouts, per split."""
+    starts = {e.metadata["seed"]: e.metadata["init"] for _, e in iter_episodes(resolve_shards(sim_shards))}
+    documents = {}
+    for split in ("train", "val", "all"):
+        out = tmp_path / split / "positions.json"
+        args = ["data", "positions", "--shards", str(sim_shards), "--split", split, "--out", str(out)]
+        assert main(args) == 0
+        documents[split] = load_positions(out)
+    train, val = split_episodes([0, 1], 0.1, 42)  # the data module's default split of 2 episodes
+    assert documents["train"]["source"]["episodes"] == train and documents["val"]["source"]["episodes"] == val
+    assert documents["all"]["n"] == 2 and documents["all"]["task"] == "transport"
+    recorded = [starts[seed] for seed in (5, 6)]  # episodes 0 and 1 are seeds 5 and 6
+    for got, want in zip(documents["all"]["positions"], recorded, strict=True):
+        for name, pose in want["objects"].items():
+            np.testing.assert_allclose(got["objects"][name]["xy"], pose["xy"])
+            assert got["objects"][name]["yaw"] == pytest.approx(pose["yaw"])
+    assert documents["train"]["positions"] + documents["val"]["positions"] == [
+        documents["all"]["positions"][i] for i in train + val
+    ]
+
+
+def test_demo_positions_of_shards_without_starts_is_one_clear_error(
+    synthetic_shards: Path, tmp_path: Path
+) -> None:
+    out = tmp_path / "positions.json"
+    with pytest.raises(ValueError, match=r"ep\d+.*'metadata.init' is missing"):
+        demo_positions(str(synthetic_shards), str(out), split="all")
+    assert not out.exists()

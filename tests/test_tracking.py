@@ -7,10 +7,13 @@ import socket
 from pathlib import Path
 
 import pytest
+import torch
 from mlflow import MlflowClient
 
 from cage import tracking
 from cage.cli import main
+from cage.policies import DiffusionPolicy
+from cage.policies.checkpoint import export_checkpoint
 from tests.conftest import TINY, TRANSPORT
 
 
@@ -112,6 +115,44 @@ def test_evaluate_records_results_on_the_policy_run(tracked_fit: dict, tmp_path:
     assert {"evaluation/transport/results.json", "evaluation/transport/results.csv",
             "evaluation/transport/results.png", "evaluation/transport/positions.json"} <= files  # fmt: skip
     assert tracked_fit["run_id"] in capsys.readouterr().out
+    steps = {m.step for m in client.get_metric_history(run.info.run_id, "eval/transport/L0/reach")}
+    assert 2 in steps, "the final policy's results are logged at its training step (2 batches)"
+
+
+def test_a_checkpoint_exports_to_the_policy_that_fit_exported(tracked_fit: dict) -> None:
+    """`cage export --ckpt last.ckpt`: the final export's EMA weights, manifest and run, plus its step."""
+    (ckpt,) = (tracked_fit["root"] / "runs").glob("*/*/checkpoints/last.ckpt")
+    assert main(["export", "--ckpt", str(ckpt)]) == 0
+    folder = ckpt.parent.parent / "policy-step2"
+    state = json.loads((folder / tracking.TRAINING_STATE).read_text())
+    assert state == {"global_step": 2, "epoch": 0, "weights": "average", "checkpoint": str(ckpt.resolve())}
+    assert tracking.read_run_reference(folder) == tracking.read_run_reference(tracked_fit["policy"])
+    for name in ("config.yaml", "manifest.json", "normalizer.json"):
+        assert (folder / name).read_text() == (tracked_fit["policy"] / name).read_text(), name
+    exported = DiffusionPolicy.from_pretrained(folder, inference=False).state_dict()
+    final = DiffusionPolicy.from_pretrained(tracked_fit["policy"], inference=False).state_dict()
+    assert exported.keys() == final.keys()
+    assert all(torch.equal(exported[k], final[k]) for k in final), "last.ckpt holds the exported EMA weights"
+
+    current = export_checkpoint(ckpt, out=folder.with_name("current"), weights="current")
+    raw = DiffusionPolicy.from_pretrained(current, inference=False).state_dict()
+    training_weights = torch.load(ckpt, weights_only=True)["current_model_state"]
+    assert all(torch.equal(raw[k], training_weights[k]) for k in training_weights)
+
+
+def test_evaluating_a_checkpoint_logs_at_its_step(tracked_fit: dict, tmp_path: Path) -> None:
+    (ckpt,) = (tracked_fit["root"] / "runs").glob("*/*/checkpoints/last.ckpt")
+    folder = export_checkpoint(ckpt, out=tmp_path / "policy")
+    code = main(
+        ["evaluate", "--ckpt", str(folder), "--task", "transport", "--trials", "1", "--max_steps", "3",
+         "--level_names", "[L0]", "--video", "false", "--out", str(tmp_path / "evaluation")]
+    )  # fmt: skip
+    assert code == 0
+    client = MlflowClient(tracked_fit["uri"])
+    history = client.get_metric_history(tracked_fit["run_id"], "eval/transport/L0/reach")
+    assert any(m.step == 2 for m in history)
+    files = artifact_paths(client, tracked_fit["run_id"], "evaluation/transport/step-2")
+    assert "evaluation/transport/step-2/results.json" in files
 
 
 def free_port() -> int:

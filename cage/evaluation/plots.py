@@ -79,7 +79,10 @@ def plot_positions(document: Mapping[str, Any]) -> bytes:
         document: a positions document (`cage.evaluation.positions.positions_document`).
     """
     objects, positions = list(document["regions"]), document["positions"]
-    title = f"{document['task']}: {document['n']} evaluation positions (seed {document['seed']})"
+    origin = f"seed {document['seed']}" if document.get("seed") is not None else "recorded starts"
+    if split := (document.get("source") or {}).get("split"):
+        origin = f"starts of the {split} demonstrations"
+    title = f"{document['task']}: {len(positions)} evaluation positions ({origin})"
     if len(objects) == 1:
         figure = Figure(figsize=(7.0, 5.0), layout="constrained")
         FigureCanvasAgg(figure)

@@ -24,7 +24,7 @@ import json
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Literal, Protocol
 
 import numpy as np
 
@@ -173,6 +173,134 @@ def positions_document(spec: TaskLayout, n: int, seed: int) -> dict[str, Any]:
     }
 
 
+def recorded_positions_document(
+    spec: TaskLayout, positions: Sequence[Mapping[str, Any]], source: Mapping[str, Any]
+) -> dict[str, Any]:
+    """A positions document of given layouts (e.g. the starts of recorded demonstrations).
+
+    Args:
+        spec: the task the layouts belong to.
+        positions: one ``{"objects": {name: {"xy": [x, y], "yaw": rad}}}`` per trial.
+        source: where the layouts come from (recorded in the document as ``source``).
+
+    Raises:
+        ValueError: a layout misses one of the task's objects or is malformed.
+    """
+    document = {
+        "format_version": FORMAT_VERSION,
+        "task": spec.name,
+        "n": len(positions),
+        "seed": None,
+        "source": dict(source),
+        "regions": {name: list(_region(spec, name)) for name in spec.objects},
+        "object_radius": {name: float(spec.object_radius[name]) for name in spec.objects},
+        "yaw_range": {name: list(_yaw_range(spec, name)) for name in spec.objects},
+        "positions": [_layout(position, spec.objects) for position in positions],
+    }
+    check_positions(document, spec, len(positions), where=str(source))
+    return document
+
+
+def check_positions(document: Mapping[str, Any], spec: TaskLayout, trials: int, where: str) -> None:
+    """A positions document must be of ``spec``'s task and hold ``trials`` layouts of all its objects.
+
+    Raises:
+        ValueError: naming ``where`` (the file) and the field that is wrong.
+    """
+    if document.get("task") != spec.name:
+        raise ValueError(f"{where}: field 'task' is {document.get('task')!r}, evaluating {spec.name!r}")
+    positions = document["positions"]
+    if len(positions) < trials:
+        raise ValueError(f"{where}: field 'positions' holds {len(positions)} layouts, {trials} trials asked")
+    for i, layout in enumerate(positions[:trials]):
+        objects = layout.get("objects") if isinstance(layout, Mapping) else None
+        missing = [n for n in spec.objects if not isinstance(objects, Mapping) or n not in objects]
+        if missing:
+            raise ValueError(f"{where}: field 'positions[{i}].objects' lacks {missing}")
+        for name in spec.objects:
+            pose = objects[name]
+            if not (isinstance(pose, Mapping) and len(pose.get("xy", ())) == 2 and "yaw" in pose):
+                raise ValueError(
+                    f"{where}: field 'positions[{i}].objects.{name}' needs 'xy' [x, y] and 'yaw'"
+                )
+
+
+def _layout(position: Mapping[str, Any], objects: Sequence[str]) -> dict[str, Any]:
+    """A layout reduced to the task's randomized objects, as floats (JSON-stable)."""
+    given = position.get("objects", {})
+    return {
+        "objects": {
+            name: {"xy": [float(v) for v in given[name]["xy"]], "yaw": float(given[name]["yaw"])}
+            for name in objects
+            if name in given
+        }
+    }
+
+
+def demo_positions(
+    shards: str,
+    out: str,
+    split: Literal["train", "val", "all"] = "train",
+    n: int | None = None,
+    val_episodes: float | int = 0.1,
+    seed: int = 42,
+) -> str:
+    """Write the initial layouts of recorded simulator demonstrations as a positions file.
+
+    ``cage evaluate --positions FILE`` then starts its trials where the demonstrations started: on
+    the training split, a policy that fails there underfits (it has not learned its own data); on the
+    held-out split, the same with layouts it was never trained on.
+
+    Args:
+        shards: the shard set (written by ``cage data generate``; episodes carry ``metadata.init``).
+        out: the positions file to write.
+        split: the data module's training or validation episodes, or all of them.
+        n: layouts to keep, in episode order (default: all of the split).
+        val_episodes: the data module's ``val_episodes``, to reproduce its split.
+        seed: the data module's ``seed`` (``seed_everything`` does not change it).
+
+    Returns:
+        The path written.
+    """
+    from cage.data.datamodule import split_episodes
+    from cage.data.manifest import resolve_shards
+    from cage.data.shards import iter_episodes
+    from cage.sim import task_spec
+    from cage.utils import write_atomic
+
+    shard_set = resolve_shards(shards)
+    train, val = split_episodes([e["index"] for e in shard_set.episodes], val_episodes, seed)
+    chosen = {"train": train, "val": val, "all": sorted(train + val)}[split][:n]
+    if not chosen:
+        raise ValueError(f"{shards}: no episodes in split {split!r} (val_episodes={val_episodes})")
+    keys = {e["key"]: e["index"] for e in shard_set.episodes if e["index"] in set(chosen)}
+    first_camera = next(iter(shard_set.manifest["cameras"]))  # an episode decodes with at least one
+    layouts, tasks = {}, set()
+    for entry, episode in iter_episodes(shard_set, keys=list(keys), cameras=[first_camera], depth_cameras=[]):
+        init = episode.metadata.get("init")
+        if not isinstance(init, Mapping):
+            raise ValueError(
+                f"{entry['shard']} [{entry['key']}]: field 'metadata.init' is missing (not a sim demo)"
+            )
+        tasks.add(episode.metadata.get("task"))
+        layouts[entry["index"]] = init
+    if len(tasks) != 1:
+        raise ValueError(
+            f"{shards}: field 'metadata.task' must name one task, found {sorted(map(str, tasks))}"
+        )
+    source = {
+        "shards": str(shards),
+        "split": split,
+        "episodes": chosen,
+        "val_episodes": val_episodes,
+        "seed": seed,
+    }
+    document = recorded_positions_document(task_spec(tasks.pop()), [layouts[i] for i in chosen], source)
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    write_atomic(Path(out), to_json(document).encode())
+    return str(out)
+
+
 def to_json(document: Mapping[str, Any]) -> str:
     """Stable text of a positions document (same input, same bytes)."""
     return json.dumps(document, indent=2, sort_keys=True) + "\n"
@@ -184,7 +312,12 @@ def load_positions(path: str | Path) -> dict[str, Any]:
     Raises:
         ValueError: the file is not a positions document of this format.
     """
-    document = json.loads(Path(path).read_text())
+    try:
+        document = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as error:
+        raise ValueError(f"{path}: unreadable positions file ({error})") from None
+    if not isinstance(document, dict):
+        raise ValueError(f"{path}: not a positions document (a JSON object with 'positions')")
     if document.get("format_version") != FORMAT_VERSION or not isinstance(document.get("positions"), list):
         raise ValueError(f"{path}: not a positions document (format_version {FORMAT_VERSION})")
     return document

@@ -28,7 +28,7 @@ from tqdm.auto import tqdm
 
 from cage.evaluation.artifacts import level_video, write_report
 from cage.evaluation.control import Policy, PostProcess
-from cage.evaluation.positions import TaskLayout, positions_document
+from cage.evaluation.positions import TaskLayout, check_positions, load_positions, positions_document
 from cage.evaluation.records import TrialRecord, jsonable
 from cage.evaluation.rollout import Env, RolloutConfig, rollout_batch
 
@@ -59,6 +59,7 @@ def evaluate(
     max_steps: int | None = None,
     image_size: int | None = None,
     batch_size: int | None = None,
+    positions: str | Path | None = None,
 ) -> dict[str, Any]:
     """Closed-loop evaluation of an exported policy in the simulator, level by level.
 
@@ -80,18 +81,27 @@ def evaluate(
             preprocessing resizes to anyway).
         batch_size: trials run in lockstep, with one batched policy call per prediction step
             (default: all trials of a level; 1 runs them one by one).
+        positions: a positions file whose first ``trials`` layouts replace the seeded evaluation
+            positions: ``cage data positions`` writes the starts of a shard set's demonstrations
+            (did the policy learn its own training data?); any report's ``positions.json`` also works.
 
     Returns:
         The ``results.json`` document.
 
     Raises:
-        ValueError: an unknown task or level, or a bad setting; nothing has run or been written then.
+        ValueError: an unknown task or level, a positions file of another task or with too few
+            layouts, or a bad setting; nothing has run or been written then.
     """
     sim = _import_sim()
     if task not in sim.TASKS:
         raise ValueError(f"unknown task {task!r}; cage.sim provides {list(sim.TASKS)}")
     level_table = select_levels(sim.load_levels(levels), level_names, source=str(levels))
     spec = sim.task_spec(task)
+    layouts = None
+    if positions is not None:
+        layouts = load_positions(positions)
+        check_positions(layouts, spec, trials, where=str(positions))
+        layouts = {**layouts, "n": trials, "positions": layouts["positions"][:trials]}
     config = RolloutConfig(  # validates before the policy loads
         max_steps=spec.max_steps if max_steps is None else max_steps,
         inference_interval=inference_interval,
@@ -118,7 +128,14 @@ def evaluate(
         config=config,
         video=video,
         batch_size=batch_size,
-        settings={"levels_file": str(levels), "image_size": size, "device": device, "out": str(out)},
+        positions=layouts,
+        settings={
+            "levels_file": str(levels),
+            "image_size": size,
+            "device": device,
+            "out": str(out),
+            "positions_file": None if positions is None else str(positions),
+        },
         policy_info={"name": Path(policy_folder).name, "folder": str(Path(policy_folder).resolve())},
     )
 
@@ -136,6 +153,7 @@ def run_evaluation(
     batch_size: int | None = None,
     settings: Mapping[str, Any] | None = None,
     policy_info: Mapping[str, Any] | None = None,
+    positions: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """`evaluate` for a policy object and any environment factory (what `evaluate` wires to cage.sim).
 
@@ -153,6 +171,8 @@ def run_evaluation(
         batch_size: trials per lockstep batch (default: all of a level's trials).
         settings: extra entries for the results' ``settings`` (e.g. the levels file).
         policy_info: extra entries for the results' ``policy`` (e.g. its folder).
+        positions: a positions document of at least ``trials`` layouts (default: seeded ones,
+            `positions_document`).
 
     Returns:
         The ``results.json`` document.
@@ -168,7 +188,9 @@ def run_evaluation(
     if out.exists() and not out.is_dir():
         raise NotADirectoryError(f"{out} exists and is not a folder")
     config = config or RolloutConfig(max_steps=spec.max_steps)
-    positions = positions_document(spec, trials, seed)
+    positions = positions_document(spec, trials, seed) if positions is None else positions
+    if len(positions["positions"]) < trials:
+        raise ValueError(f"positions hold {len(positions['positions'])} layouts, {trials} trials asked")
     postprocess = PostProcess.for_policy(policy)
     records: dict[str, list[TrialRecord]] = {}
     videos: dict[str, tuple[bytes, str]] = {}

@@ -33,6 +33,7 @@ CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
 NORMALIZER_NAME = "normalizer.json"
 MANIFEST_NAME = "manifest.json"
+CHECKPOINT_MANIFEST_KEY = "cage_data_manifest"  # the training data's manifest inside a checkpoint
 
 
 class DiffusionPolicy(pl.LightningModule):
@@ -304,6 +305,8 @@ class DiffusionPolicy(pl.LightningModule):
             if key in checkpoint:
                 for name in self.referenced_state_keys():
                     checkpoint[key].pop(name, None)
+        if self.data_manifest is not None:  # JSON-like, so weights_only loading reads it back
+            checkpoint[CHECKPOINT_MANIFEST_KEY] = self.data_manifest
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         # Put the referenced weights back so that loading stays strict for everything else.
@@ -312,6 +315,8 @@ class DiffusionPolicy(pl.LightningModule):
             if key in checkpoint:
                 for name in self.referenced_state_keys():
                     checkpoint[key].setdefault(name, own[name])
+        if self.data_manifest is None:
+            self.data_manifest = checkpoint.get(CHECKPOINT_MANIFEST_KEY)
 
     # ----------------------------------------------------------------------------------------------
     # Export

@@ -209,7 +209,12 @@ def _run_member(
             export, exp.task, levels=exp.levels, trials=member.trials, out=folder / "evaluation",
             level_names=list(study.levels), max_steps=member.max_steps, video=member.video,
         )  # fmt: skip
-        tracking.log_evaluation(tracking.RunReference(uri, run_id), results, folder / "evaluation")
+        tracking.log_evaluation(
+            tracking.RunReference(uri, run_id),
+            results,
+            folder / "evaluation",
+            tracking.read_training_state(export),
+        )
         client.set_tag(run_id, STAGES, ",".join(results["stages"]))
     except BaseException:
         client.set_tag(run_id, STATUS, "failed")

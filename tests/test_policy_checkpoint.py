@@ -1,0 +1,68 @@
+"""`cage.policies.checkpoint`: bad checkpoints are one clear error, and nothing is unpickled."""
+
+from __future__ import annotations
+
+import collections
+from pathlib import Path
+
+import pytest
+import torch
+
+from cage.policies.checkpoint import export_checkpoint, load_checkpoint
+from tests.test_policy_cage import tiny_cage
+
+
+def lightning_like_checkpoint(policy, **overrides) -> dict:
+    hparams = {"_class_path": "cage.policies.CAGE", **dict(policy.hparams)}
+    return {"state_dict": policy.state_dict(), "hyper_parameters": hparams, "global_step": 7, "epoch": 1,
+            **overrides}  # fmt: skip
+
+
+def test_a_checkpoint_without_ema_or_manifest_exports_its_weights(tmp_path: Path) -> None:
+    policy = tiny_cage()
+    torch.save(lightning_like_checkpoint(policy), tmp_path / "epoch=1.ckpt")
+    folder = export_checkpoint(tmp_path / "epoch=1.ckpt")
+    assert folder == tmp_path / "policy-step7"
+    assert '"weights": "current"' in (folder / "training.json").read_text()  # no EMA in this checkpoint
+    assert not (folder / "manifest.json").exists() and not (folder / "tracking.json").exists()
+    loaded, info = load_checkpoint(tmp_path / "epoch=1.ckpt")
+    assert not info["averaged"] and info["global_step"] == 7
+    for key, value in policy.state_dict().items():
+        assert torch.equal(loaded.state_dict()[key], value), key
+
+
+class Payload:
+    """Not a tensor or a plain container: unpickling it would run arbitrary code."""
+
+
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [
+        ("text", "cannot read as a weights-only"),
+        ({"state_dict": {}}, r"'hyper_parameters._class_path' is missing"),
+        ({"hyper_parameters": {"_class_path": "cage.policies.CAGE"}}, "'state_dict' is missing"),
+        ({"state_dict": {}, "hyper_parameters": {"_class_path": "os.system"}}, "is not a DiffusionPolicy"),
+        ({"state_dict": {}, "hyper_parameters": {"_class_path": "cage.policies.CAGE", "depth": 3}},
+         "'hyper_parameters' does not fit CAGE"),
+        ({"state_dict": {}, "hyper_parameters": {"_class_path": "cage.policies.CAGE"}, "x": Payload()},
+         "cannot read as a weights-only"),
+    ],
+)  # fmt: skip
+def test_bad_checkpoints_are_one_clear_error_naming_the_file(content, message: str, tmp_path: Path) -> None:
+    path = tmp_path / "bad.ckpt"
+    if content == "text":
+        path.write_text("not a checkpoint")
+    else:
+        torch.save(content, path)
+    with pytest.raises(ValueError, match=message) as error:
+        export_checkpoint(path)
+    assert str(path) in str(error.value)
+    assert [p.name for p in tmp_path.iterdir()] == ["bad.ckpt"], "nothing written"
+
+
+def test_mismatched_weights_are_one_clear_error(tmp_path: Path) -> None:
+    checkpoint = lightning_like_checkpoint(tiny_cage())
+    checkpoint["state_dict"] = collections.OrderedDict(list(checkpoint["state_dict"].items())[1:])
+    torch.save(checkpoint, tmp_path / "partial.ckpt")
+    with pytest.raises(ValueError, match=r"partial\.ckpt: field 'state_dict' does not match .*missing"):
+        load_checkpoint(tmp_path / "partial.ckpt")

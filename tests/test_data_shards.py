@@ -237,3 +237,15 @@ def test_write_synthetic_returns_the_manifest(tmp_path):
 def test_episode_validate_names_the_field(episodes, change, message):
     with pytest.raises(ValueError, match=message):
         dataclasses.replace(episodes[0], **change(episodes[0])).validate()
+
+
+@pytest.mark.parametrize("cameras", [("fixed",), ("in_hand",), ("fixed", "in_hand")])
+def test_synthetic_episodes_of_any_camera_subset_round_trip(cameras, tmp_path):
+    """Each camera comes with exactly its own calibration; depth only with the fixed camera."""
+    (episode,) = synthetic_episodes(1, frames_per_episode=3, image_size=16, cameras=cameras)
+    assert tuple(episode.frames) == cameras and set(episode.intrinsics) == set(cameras)
+    assert set(episode.depth) == set(episode.extrinsics) == {"fixed"} & set(cameras)
+    write_shards([episode], tmp_path / "set", fps=10.0)
+    ((_, loaded),) = iter_episodes(resolve_shards(tmp_path / "set"))
+    for camera in cameras:
+        np.testing.assert_array_equal(loaded.intrinsics[camera], episode.intrinsics[camera])

@@ -54,6 +54,7 @@ def test_fit_records_config_tags_metrics_and_artifacts(tracked_fit: dict, synthe
     params, tags, metrics = run.data.params, run.data.tags, run.data.metrics
     assert params["model/class_path"] == "cage.policies.CAGE"
     assert params["model/init_args/token_dim"] == "32"  # the tiny config won over transport.yaml
+    assert not {"lr", "token_dim", "_instantiator"} & set(params), "model hparams only once, prefixed"
     assert params["data/batch_size"] == "4"
     assert tags["cage.policy"] == "CAGE" and tags["cage.experiment"] == "transport/tiny"
     assert tags["cage.configs"].split(",")[-1].endswith("tiny_cage.yaml")

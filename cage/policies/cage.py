@@ -116,7 +116,7 @@ class CAGE(DiffusionPolicy):
             resize_size=resize_size,
             **kwargs,
         )
-        self.save_hyperparameters()
+        self.save_hyperparameters(logger=False)  # TrackedConfig logs them, prefixed (model/init_args/lr)
         for box, value, choices in (
             ("encoder", encoder, Encoder),
             ("compressor", compressor, Compressor),

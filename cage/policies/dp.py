@@ -68,7 +68,7 @@ class DP(DiffusionPolicy):
             resize_size=resize_size,
             **kwargs,
         )
-        self.save_hyperparameters()
+        self.save_hyperparameters(logger=False)  # TrackedConfig logs them, prefixed (model/init_args/lr)
         # 1. Image encoder: one ResNet (GroupNorm, random init) + spatial softmax per camera.
         self.encoder = ResNetEncoder(self.cameras, resnet=resnet, out_dim=feature_dim)
         # 2. FiLM UNet on the step embedding ++ the N_cam x T_o features, flattened.

@@ -92,7 +92,7 @@ class RISELite(DiffusionPolicy):
             resize_size=resize_size,
             **kwargs,
         )
-        self.save_hyperparameters()
+        self.save_hyperparameters(logger=False)  # TrackedConfig logs them, prefixed (model/init_args/lr)
         # 1. Point-cloud encoder: cropped, voxelized cloud -> <= max_tokens tokens with 3-D positions.
         self.point_encoder = PointCloudEncoder(
             out_dim=token_dim,

@@ -139,7 +139,7 @@ def _episode(
         action=action,
         timestamps=np.arange(num_frames, dtype=np.float64) / FPS,
         depth={"fixed": np.stack(depth)} if has_fixed else {},
-        intrinsics={"fixed": fixed_k, "in_hand": in_hand_k} if has_fixed else {"in_hand": in_hand_k},
+        intrinsics={c: k for c, k in (("fixed", fixed_k), ("in_hand", in_hand_k)) if c in cameras},
         extrinsics={"fixed": _homogeneous(fixed_rotation, fixed_position)} if has_fixed else {},
         metadata={
             "task": "synthetic_reach_grasp",

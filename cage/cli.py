@@ -194,7 +194,8 @@ def evaluate_main(argv: list[str]) -> int:
     with tracking.resolve_policy(ckpt, uri) as (folder, run):
         if track and run is not None:
             tracking.check_tracking_uri(run.tracking_uri)  # before the rollouts, not after
-        state = tracking.read_training_state(folder)  # before the rollouts, and while the folder exists
+        # Read before the rollouts, while a downloaded folder still exists.
+        state = tracking.read_training_state(folder) if track and run is not None else None
         results = evaluate(folder, **options)
     print(format_table(results))
     if track and run is not None:

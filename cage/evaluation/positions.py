@@ -257,7 +257,7 @@ def demo_positions(
         split: the data module's training or validation episodes, or all of them.
         n: layouts to keep, in episode order (default: all of the split).
         val_episodes: the data module's ``val_episodes``, to reproduce its split.
-        seed: the data module's ``seed`` (``seed_everything`` does not change it).
+        seed: the data module's ``seed``, to reproduce its split.
 
     Returns:
         The path written.
@@ -268,15 +268,17 @@ def demo_positions(
     from cage.sim import task_spec
     from cage.utils import write_atomic
 
+    if n is not None and n < 1:
+        raise ValueError(f"need n >= 1 layouts, got {n=}")
     shard_set = resolve_shards(shards)
     train, val = split_episodes([e["index"] for e in shard_set.episodes], val_episodes, seed)
     chosen = {"train": train, "val": val, "all": sorted(train + val)}[split][:n]
     if not chosen:
         raise ValueError(f"{shards}: no episodes in split {split!r} (val_episodes={val_episodes})")
-    keys = {e["key"]: e["index"] for e in shard_set.episodes if e["index"] in set(chosen)}
+    keys = [e["key"] for e in shard_set.episodes if e["index"] in set(chosen)]
     first_camera = next(iter(shard_set.manifest["cameras"]))  # an episode decodes with at least one
     layouts, tasks = {}, set()
-    for entry, episode in iter_episodes(shard_set, keys=list(keys), cameras=[first_camera], depth_cameras=[]):
+    for entry, episode in iter_episodes(shard_set, keys=keys, cameras=[first_camera], depth_cameras=[]):
         init = episode.metadata.get("init")
         if not isinstance(init, Mapping):
             raise ValueError(

@@ -366,9 +366,8 @@ class DiffusionPolicy(pl.LightningModule):
         if not config_path.is_file():
             raise FileNotFoundError(f"{config_path}: not a cage policy folder (no {CONFIG_NAME})")
         config = json.loads(config_path.read_text())
-        module_name, _, class_name = config["class_path"].rpartition(".")
-        policy_cls = getattr(importlib.import_module(module_name), class_name, None)
-        if not (isinstance(policy_cls, type) and issubclass(policy_cls, cls)):
+        policy_cls = policy_class(config["class_path"], cls)
+        if policy_cls is None:
             raise TypeError(f"{config_path}: class_path {config['class_path']!r} is not a {cls.__name__}")
         policy = policy_cls(**config["init_args"])
         state = load_file(str(folder / WEIGHTS_NAME), device=str(map_location))
@@ -388,6 +387,18 @@ class DiffusionPolicy(pl.LightningModule):
             policy.eval()
             policy.prepare_for_inference()
         return policy
+
+
+def policy_class(
+    class_path: str, base: type[DiffusionPolicy] = DiffusionPolicy
+) -> type[DiffusionPolicy] | None:
+    """The class a ``class_path`` names (``cage.policies.CAGE``), or None unless it subclasses ``base``."""
+    module_name, _, class_name = str(class_path).rpartition(".")
+    try:
+        found = getattr(importlib.import_module(module_name), class_name, None)
+    except ImportError:
+        return None
+    return found if isinstance(found, type) and issubclass(found, base) else None
 
 
 def _check_normalizer(path: Path, bounds: dict[str, Any]) -> None:

@@ -12,7 +12,6 @@ policy is rebuilt from the hyper-parameters LightningCLI stored in it (``_class_
 
 from __future__ import annotations
 
-import importlib
 from pathlib import Path
 from typing import Any, Literal
 
@@ -21,7 +20,7 @@ import torch
 from cage import tracking
 from cage.callbacks import CONFIG_FILENAME
 from cage.data.manifest import resolve_shards
-from cage.policies.base import CHECKPOINT_MANIFEST_KEY, DiffusionPolicy
+from cage.policies.base import CHECKPOINT_MANIFEST_KEY, DiffusionPolicy, policy_class
 
 
 def load_checkpoint(
@@ -63,7 +62,11 @@ def load_checkpoint(
         )
     if "state_dict" not in checkpoint:
         raise ValueError(f"{path}: field 'state_dict' is missing: the checkpoint holds no weights")
-    policy_cls = _policy_class(hparams["_class_path"], path)
+    policy_cls = policy_class(hparams["_class_path"])
+    if policy_cls is None:
+        raise ValueError(
+            f"{path}: hyper_parameters._class_path {hparams['_class_path']!r} is not a DiffusionPolicy"
+        )
     try:
         policy = policy_cls(**{k: v for k, v in hparams.items() if not k.startswith("_")})
     except TypeError as error:  # arguments of another version of the class
@@ -137,14 +140,3 @@ def export_checkpoint(
     if reference := info.get(tracking.CHECKPOINT_RUN_KEY):
         extra[tracking.RUN_REFERENCE] = tracking.run_reference_text(tracking.RunReference(**reference))
     return policy.save_pretrained(folder, extra_files=extra)
-
-
-def _policy_class(class_path: str, path: Path) -> type[DiffusionPolicy]:
-    module_name, _, class_name = str(class_path).rpartition(".")
-    try:
-        policy_cls = getattr(importlib.import_module(module_name), class_name, None)
-    except ImportError:
-        policy_cls = None
-    if not (isinstance(policy_cls, type) and issubclass(policy_cls, DiffusionPolicy)):
-        raise ValueError(f"{path}: hyper_parameters._class_path {class_path!r} is not a DiffusionPolicy")
-    return policy_cls

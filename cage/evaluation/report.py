@@ -18,6 +18,7 @@ evaluation that fails leaves ``out`` as it was.
 from __future__ import annotations
 
 import dataclasses
+import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -196,7 +197,15 @@ def run_evaluation(
     videos: dict[str, tuple[bytes, str]] = {}
 
     start = time.perf_counter()
-    with tqdm(total=len(levels) * trials, desc=f"evaluate {spec.name}", bar_format=PROGRESS_FORMAT) as bar:
+    # The bar moves every control step: in a log file (no terminal) that would be thousands of lines.
+    interval = 0.1 if sys.stderr.isatty() else 30.0
+    bar = tqdm(
+        total=len(levels) * trials,
+        desc=f"evaluate {spec.name}",
+        bar_format=PROGRESS_FORMAT,
+        mininterval=interval,
+    )
+    with bar:
         for name, level in levels.items():
             records[name] = []
             for first in range(0, trials, batch_size):

@@ -134,6 +134,7 @@ def test_unknown_level_names_and_bad_settings_raise_one_clear_error(tmp_path: Pa
     with pytest.raises(ValueError, match=r"unknown level\(s\) \['L9'\] in levels 'default'.*'L0', 'L1_bg'"):
         select_levels(LEVELS, ["L0", "L9"], source="default")
     assert list(select_levels(LEVELS, ["L1_bg", "L0"], source="default")) == ["L1_bg", "L0"]
+    assert list(select_levels(LEVELS, "L1_bg", source="default")) == ["L1_bg"]  # one name, not 5 letters
     with pytest.raises(ValueError, match="trials >= 1"):
         run_evaluation(RecordingPolicy(), FakeSpec(), LEVELS, FakeEnv, tmp_path, trials=0)
     assert not any(tmp_path.iterdir())

@@ -56,7 +56,7 @@ def evaluate(
     ensemble_horizon: int = 12,
     video: bool = True,
     device: str = "cpu",
-    level_names: Sequence[str] | None = None,
+    level_names: Sequence[str] | str | None = None,
     max_steps: int | None = None,
     image_size: int | None = None,
     batch_size: int | None = None,
@@ -76,7 +76,7 @@ def evaluate(
             paper: 12 for CAGE and DP, all T_a = 20 for RISE); capped at the policy's T_a.
         video: write a video of the first trial of every level.
         device: torch device of the policy.
-        level_names: run only these levels of the file (default: all, in file order).
+        level_names: run only this level or these levels of the file (default: all, in file order).
         max_steps: cut episodes after this many control steps (default: the task's ``max_steps``).
         image_size: side of the rendered images (default: the policy's ``resize_size``, the size its
             preprocessing resizes to anyway).
@@ -252,14 +252,16 @@ def _close(envs: Sequence[Env]) -> None:
             env.close()
 
 
-def select_levels(table: Mapping[str, Any], names: Sequence[str] | None, source: str) -> dict[str, Any]:
-    """The levels to run, in file order when ``names`` is None, else in the given order.
+def select_levels(table: Mapping[str, Any], names: Sequence[str] | str | None, source: str) -> dict[str, Any]:
+    """The levels to run, in file order when ``names`` is None, else in the given order (one name or several).
 
     Raises:
         ValueError: a name that the levels file does not define.
     """
     if names is None:
         return dict(table)
+    if isinstance(names, str):  # `--level_names L0` on the command line; not its characters
+        names = [names]
     unknown = [n for n in names if n not in table]
     if unknown:
         raise ValueError(f"unknown level(s) {unknown} in levels {source!r}; it defines {list(table)}")

@@ -198,14 +198,12 @@ def run_evaluation(
 
     start = time.perf_counter()
     # The bar moves every control step: in a log file (no terminal) that would be thousands of lines.
-    interval = 0.1 if sys.stderr.isatty() else 30.0
-    bar = tqdm(
+    with tqdm(
         total=len(levels) * trials,
         desc=f"evaluate {spec.name}",
         bar_format=PROGRESS_FORMAT,
-        mininterval=interval,
-    )
-    with bar:
+        mininterval=0.1 if sys.stderr.isatty() else 30.0,
+    ) as bar:
         for name, level in levels.items():
             records[name] = []
             for first in range(0, trials, batch_size):

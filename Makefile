@@ -22,16 +22,20 @@ test: install
 	$(PY) -m pytest -q $(PYTEST_ARGS)
 
 # The main job on the built-in simulated benchmark: 50 scripted Transport demonstrations, the CPU preset
-# of CAGE trained on them, closed-loop evaluation at L0, L1 (background, object, camera) and L2.
+# of CAGE trained on them, closed-loop evaluation at L0, L1 (background, object, camera) and L2, and which
+# of its inputs the trained policy uses (held-out episodes).
 DEMO_EPOCHS ?= 22
+DEMO_POLICY = "$$(ls -td $(DEMO_DIR)/runs/*/*/policy | head -1)"
 demo: install
 	$(CAGE) data generate --task transport --episodes 50 --workers 2 --image_size 128 \
 		--out $(DEMO_DIR)/shards --overwrite true
 	$(CAGE) fit --config experiments/transport.yaml --config experiments/presets/cpu.yaml \
 		--data.shards $(DEMO_DIR)/shards --trainer.max_epochs $(DEMO_EPOCHS) \
 		--trainer.default_root_dir $(DEMO_DIR)/runs
-	$(CAGE) evaluate --ckpt "$$(ls -td $(DEMO_DIR)/runs/*/*/policy | head -1)" --task transport \
+	$(CAGE) evaluate --ckpt $(DEMO_POLICY) --task transport \
 		--levels default --trials 15 --out $(DEMO_DIR)/evaluation
+	$(CAGE) reliance --ckpt $(DEMO_POLICY) --shards $(DEMO_DIR)/shards \
+		--out $(DEMO_DIR)/evaluation/reliance.json
 
 # Inference latency of CAGE, DP and RISE-lite at full size on this machine, as ratios to DP (a few minutes
 # on 2 CPU cores); the table goes to benchmarks/results/latency.{md,json}.

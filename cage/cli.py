@@ -15,6 +15,9 @@
   evaluation in the simulator, stage-wise success per generalization level (`cage.evaluation`); the
   results are recorded on the policy's MLflow run, at the training step of its weights. POLICY: a
   folder, ``runs:/...`` or ``models:/...``.
+- ``cage reliance --ckpt POLICY --shards DIR [--split val]``: how much the policy's denoising loss depends
+  on each input (images per camera, proprioception), each swapped with another episode's
+  (`cage.evaluation.reliance`).
 - ``cage study list | run NAME [--preset smoke|cpu|paper] | report NAME``: the experiment registry's
   studies (`cage.study`), as nested MLflow runs, and their tables rebuilt from MLflow.
 """
@@ -44,6 +47,7 @@ EXTRA_COMMANDS = {
     "`cage data positions --shards DIR --out FILE`: the demonstrations' starts",
     "export": "a training checkpoint as a policy folder: `cage export --ckpt RUN/checkpoints/last.ckpt`",
     "evaluate": "closed-loop evaluation in cage.sim: `cage evaluate --ckpt POLICY --task transport`",
+    "reliance": "which inputs a policy uses: `cage reliance --ckpt POLICY --shards DIR` (offline)",
     "study": "registry studies: `cage study list | run NAME [--preset smoke|cpu|paper] | report NAME`",
 }
 
@@ -207,6 +211,32 @@ def evaluate_main(argv: list[str]) -> int:
     return 0
 
 
+def reliance_main(argv: list[str]) -> int:
+    """``cage reliance --ckpt POLICY --shards DIR [--split val|train] [--windows 256] [--out FILE]``."""
+    from jsonargparse import ArgumentParser
+
+    from cage import tracking
+    from cage.evaluation.reliance import format_reliance, policy_reliance
+
+    parser = ArgumentParser(
+        prog="cage reliance",
+        description="Denoising loss of a policy with each input swapped with another episode's.",
+    )
+    parser.add_argument(
+        "--ckpt", required=True, help="exported policy: a folder, runs:/<run id>/policy or models:/..."
+    )
+    parser.add_argument(
+        "--tracking_uri", type=str | None, default=None, help="MLflow store of runs:/ and models:/ URIs"
+    )
+    parser.add_function_arguments(policy_reliance, skip={"policy_folder"})
+    options = parser.parse_args(argv).as_dict()
+    ckpt, uri = options.pop("ckpt"), options.pop("tracking_uri")
+    with tracking.resolve_policy(ckpt, uri) as (folder, _):
+        result = policy_reliance(folder, **options)
+    print(format_reliance(result))
+    return 0
+
+
 def study_main(argv: list[str]) -> int:
     """``cage study list | run NAME [--preset P] [--force true] | report NAME [--preset P]``."""
     from jsonargparse import CLI
@@ -242,6 +272,8 @@ def _dispatch(argv: list[str] | None) -> int:
         return export_main(argv[1:])
     if argv and argv[0] == "evaluate":
         return evaluate_main(argv[1:])
+    if argv and argv[0] == "reliance":
+        return reliance_main(argv[1:])
     if argv and argv[0] == "study":
         return study_main(argv[1:])
     if not argv or argv[0] in ("-h", "--help"):

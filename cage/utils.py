@@ -6,9 +6,13 @@ import contextlib
 import os
 import re
 import shutil
+import sys
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
+
+from tqdm.auto import tqdm
 
 
 def write_atomic(path: Path, data: bytes) -> None:
@@ -20,6 +24,16 @@ def write_atomic(path: Path, data: bytes) -> None:
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def progress_bar(*args: Any, **kwargs: Any) -> tqdm:
+    """A tqdm bar that refreshes every 0.1 s in a terminal and every 30 s in a log file.
+
+    tqdm's default redraws a line per update where stderr is not a terminal: thousands of lines in the
+    log of a job that steps a bar per episode or control step.
+    """
+    kwargs.setdefault("mininterval", 0.1 if sys.stderr.isatty() else 30.0)
+    return tqdm(*args, **kwargs)
 
 
 def safe_file_name(name: str) -> str:

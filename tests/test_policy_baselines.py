@@ -183,6 +183,25 @@ def test_cage_ablations_keep_the_proprio_prefix_and_train(name: str) -> None:
     assert policy.sample_actions(batch).shape == (1, policy.action_horizon, 10)
 
 
+def test_cage_without_the_proprio_prefix_denoises_from_images_alone() -> None:
+    torch.manual_seed(0)
+    policy = tiny_cage(proprio_prefix=False)
+    assert not policy.data_spec.proprio and policy.data_spec.action_representation == "relative"
+    batch = batch_for(policy, batch_size=1)
+    assert_every_trainable_parameter_gets_a_gradient(policy, batch)
+    policy.eval()
+    cond = policy.encode_observations(batch)
+    noisy, steps = torch.randn(1, policy.action_horizon, 10), torch.tensor([3])
+    other_proprio = {**batch, K.PROPRIO: batch[K.PROPRIO] + 1.0}
+    prediction = policy.predict_noise(noisy, steps, cond, batch)
+    assert prediction.shape == (1, policy.action_horizon, 10)
+    torch.testing.assert_close(policy.predict_noise(noisy, steps, cond, other_proprio), prediction)
+    other_images = {**batch, K.IMAGES: {c: 255 - v for c, v in batch[K.IMAGES].items()}}
+    assert not torch.allclose(
+        policy.predict_noise(noisy, steps, policy.encode_observations(other_images), batch), prediction
+    )
+
+
 def test_cage_box_choices_are_validated() -> None:
     with pytest.raises(ValueError, match="compressor='mean'"):
         tiny_cage(compressor="mean")

@@ -113,10 +113,14 @@ class WindowStream(IterableDataset):
         """Select the epoch whose permutation, shuffle and augmentation the next iteration uses."""
         self.epoch = epoch
 
+    @property
+    def num_windows(self) -> int:
+        """Windows of the served episodes, one per recorded frame, before the padding of full batches."""
+        return sum(self._entries[e]["num_frames"] for e in self.episodes)
+
     def __len__(self) -> int:
         """Batches this rank yields per epoch (the same on every rank)."""
-        num_windows = sum(self._entries[e]["num_frames"] for e in self.episodes)
-        return math.ceil(num_windows / (self.world_size * self.batch_size))
+        return math.ceil(self.num_windows / (self.world_size * self.batch_size))
 
     def plan(self, worker: int = 0, num_workers: int = 1) -> list[WindowRef]:
         """(episode, frame) of every window a worker of this rank serves this epoch, before shuffling."""

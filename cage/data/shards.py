@@ -32,7 +32,6 @@ from typing import Any
 
 import numpy as np
 from PIL import Image
-from tqdm.auto import tqdm
 from webdataset import tariterators
 from webdataset.writer import TarWriter
 
@@ -51,6 +50,7 @@ from cage.data.manifest import (
     resolve_shards,
     verify_shards,
 )
+from cage.utils import progress_bar
 
 __all__ = [
     "DECODE_COUNTER",
@@ -146,7 +146,7 @@ def _write_staged(episodes, staging: Path, per_shard: int, fps: float, quality: 
     writer: TarWriter | None = None
     try:
         for index, episode in enumerate(
-            tqdm(episodes, total=total, disable=not progress, desc="writing shards", unit="episode")
+            progress_bar(episodes, total=total, disable=not progress, desc="writing shards", unit="episode")
         ):
             try:
                 episode.validate()

@@ -7,6 +7,8 @@
 - `generate_positions`: seeded, stratified initial object poses, the same for every policy.
 - `rollout` / `rollout_batch`: episodes of the closed loop (several in lockstep, batched inference).
 - `ObservationHistory`, `PostProcess`: the other loop pieces the real-robot runtime reuses.
+- `cage.evaluation.reliance` (offline, not imported here): which inputs a policy's denoising loss depends
+  on, each swapped with another episode's (`cage reliance`).
 """
 
 from cage.evaluation.artifacts import format_table

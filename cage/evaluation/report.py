@@ -18,20 +18,19 @@ evaluation that fails leaves ``out`` as it was.
 from __future__ import annotations
 
 import dataclasses
-import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
-from tqdm.auto import tqdm
 
 from cage.evaluation.artifacts import level_video, write_report
 from cage.evaluation.control import Policy, PostProcess
 from cage.evaluation.positions import TaskLayout, check_positions, load_positions, positions_document
 from cage.evaluation.records import TrialRecord, jsonable
 from cage.evaluation.rollout import Env, RolloutConfig, rollout_batch
+from cage.utils import progress_bar
 
 FORMAT_VERSION = 1
 SIM_API = ("TASKS", "TabletopEnv", "load_levels", "task_spec")  # what evaluate uses of cage.sim
@@ -197,13 +196,8 @@ def run_evaluation(
     videos: dict[str, tuple[bytes, str]] = {}
 
     start = time.perf_counter()
-    # The bar moves every control step: in a log file (no terminal) that would be thousands of lines.
-    with tqdm(
-        total=len(levels) * trials,
-        desc=f"evaluate {spec.name}",
-        bar_format=PROGRESS_FORMAT,
-        mininterval=0.1 if sys.stderr.isatty() else 30.0,
-    ) as bar:
+    total = len(levels) * trials
+    with progress_bar(total=total, desc=f"evaluate {spec.name}", bar_format=PROGRESS_FORMAT) as bar:
         for name, level in levels.items():
             records[name] = []
             for first in range(0, trials, batch_size):

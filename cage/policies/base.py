@@ -140,18 +140,24 @@ class DiffusionPolicy(pl.LightningModule):
     # Diffusion
     # ----------------------------------------------------------------------------------------------
 
-    def compute_loss(self, batch: dict[str, Any]) -> torch.Tensor:
+    def compute_loss(
+        self, batch: dict[str, Any], noise: torch.Tensor | None = None, timesteps: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """Epsilon-prediction MSE on the T_a action steps.
 
         Args:
             batch: ``ACTION`` (B, T_a, 10) normalized actions plus the observations the policy reads.
+            noise: (B, T_a, 10) noise to add; None draws it (given, losses of two batches pair up).
+            timesteps: (B,) diffusion steps; None draws them uniformly.
         """
         actions = batch[K.ACTION]
         cond = self.encode_observations(batch)
-        noise = torch.randn_like(actions)
-        timesteps = torch.randint(
-            0, self.noise_scheduler.config.num_train_timesteps, (actions.shape[0],), device=actions.device
-        )
+        if noise is None:
+            noise = torch.randn_like(actions)
+        if timesteps is None:
+            timesteps = torch.randint(
+                0, self.noise_scheduler.config.num_train_timesteps, (actions.shape[0],), device=actions.device
+            )
         noisy_actions = self.noise_scheduler.add_noise(actions, noise, timesteps)
         return F.mse_loss(self.predict_noise(noisy_actions, timesteps, cond, batch), noise)
 

@@ -15,17 +15,20 @@ paper's ablation table are configs (`experiments/ablations/`), not copies of thi
   Policy's ConditionalUnet1D, FiLM on the step and the flattened tokens).
 
 Whatever the pieces, the proprioception prefix and T_o stay CAGE's (the paper's footnote to the table).
+``proprio_prefix=False`` drops the prefix (not a paper ablation: a probe of what the UNet learns from it).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import replace
 from typing import Any, Literal, get_args
 
 import torch
 from torch import nn
 
 from cage import constants as K
+from cage.data.spec import DataSpec
 from cage.nn import (
     AttnUnet1D,
     CausalObservationPerceiver,
@@ -75,6 +78,9 @@ class CAGE(DiffusionPolicy):
         unet_kernel_size: temporal convolution kernel of the UNet (Attn-UNet: 3; DP's FiLM UNet: 5).
         unet_heads: attention heads in the Attn-UNet.
         unet_step_embed_dim: diffusion-step embedding size (Attn-UNet: 512; DP's FiLM UNet: 128).
+        proprio_prefix: prefix the UNet's sample with the T_o clean proprioception frames (paper); False
+            leaves the UNet the noisy actions alone, as DP (proprioception then only anchors relative
+            actions).
         **kwargs: training and sampling options of `DiffusionPolicy` (lr, num_inference_steps, ...).
     """
 
@@ -105,6 +111,7 @@ class CAGE(DiffusionPolicy):
         unet_kernel_size: int = 3,
         unet_heads: int = 8,
         unet_step_embed_dim: int = 512,
+        proprio_prefix: bool = True,
         **kwargs: Any,
     ) -> None:
         super().__init__(
@@ -125,6 +132,7 @@ class CAGE(DiffusionPolicy):
             if value not in get_args(choices):
                 raise ValueError(f"{box} must be one of {get_args(choices)}, got {box}={value!r}")
         self.uses_dinov2 = encoder == "dinov2"
+        self.proprio_prefix = proprio_prefix
         # 1. Image encoder: one frozen DINOv2 shared by the cameras with one LoRA adapter per camera
         #    (B, N, T_o, 256, D); or one ResNet per camera, trained from scratch (B, N, T_o, 1, D).
         if self.uses_dinov2:
@@ -183,6 +191,10 @@ class CAGE(DiffusionPolicy):
                 step_embed_dim=unet_step_embed_dim,
             )
 
+    @property
+    def data_spec(self) -> DataSpec:
+        return super().data_spec if self.proprio_prefix else replace(super().data_spec, proprio=False)
+
     def encode_observations(self, batch: dict[str, Any]) -> torch.Tensor:
         """Images (camera -> (B, T_o, 3, S, S) uint8) -> condition tokens (B, M, D).
 
@@ -197,6 +209,8 @@ class CAGE(DiffusionPolicy):
     ) -> torch.Tensor:
         """Proprioception (B, T_o, 10), clean, is prefixed to the noisy actions (B, T_a, 10); the
         prediction on the prefix is dropped so the loss covers the T_a action steps only."""
+        if not self.proprio_prefix:
+            return self.noise_predictor(noisy_actions, timesteps, cond)
         proprio = batch[K.PROPRIO].to(noisy_actions.dtype)
         sample = torch.cat([proprio, noisy_actions], dim=1)  # (B, T_o + T_a, 10)
         return self.noise_predictor(sample, timesteps, cond)[:, self.obs_horizon :]

@@ -18,12 +18,12 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
-from tqdm.auto import tqdm
 
 from cage.data.episode import Episode
 from cage.sim import CAMERAS, TASKS, TabletopEnv
 from cage.sim.experts import EXPERTS, seeded_rollout
 from cage.sim.physics import CONTROL_HZ
+from cage.utils import progress_bar
 
 TRAINING_LEVEL = "L0"
 MAX_ATTEMPTS_PER_EPISODE = 3  # give up when the expert fails this often (it succeeds > 95 % of the time)
@@ -88,7 +88,7 @@ def demonstrations(
     """
     max_attempts = MAX_ATTEMPTS_PER_EPISODE * episodes
     kept = attempts = 0
-    bar = tqdm(total=episodes, desc=f"generating {task} demos", unit="episode")
+    bar = progress_bar(total=episodes, desc=f"generating {task} demos", unit="episode")
     try:
         for candidate, episode in _attempts(task, image_size, itertools.count(seed), workers, episodes):
             attempts += 1

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import torch
+from lightning.fabric.utilities.apply_func import apply_to_collection, move_data_to_device
 
 from cage import constants as K
 from cage.data.datamodule import DemoDataModule
@@ -59,7 +60,7 @@ def policy_reliance(
         batch_size=batch_size,
         num_workers=0,
         val_episodes=val_episodes,
-        color_jitter=False,
+        color_jitter=False,  # with no geometric augmentation either: the centre crop, as validation
         workspace_low=bounds["workspace_low"],
         workspace_high=bounds["workspace_high"],
         width_max=bounds["width_max"],
@@ -70,7 +71,6 @@ def policy_reliance(
     stream = data.val_set if split == "val" else data.train_set
     if stream is None:
         raise ValueError(f"{shards}: no held-out episodes with {val_episodes=}; use split='train'")
-    stream.augmenter = None  # the validation centre crop for training episodes too: no augmentation
     windows_batch = gather_windows(iter(stream), windows, stream.num_windows, seed)
     result = input_reliance(policy, windows_batch, batch_size=batch_size, seed=seed)
     result = {"policy": str(policy_folder), "shards": str(shards), "split": split, **result}
@@ -143,13 +143,13 @@ def input_reliance(
             batch = _index(windows, rows)
             if swap is not None:
                 key, camera = swap
-                other = _index(windows, partner[rows])[key]
+                other = _index(windows[key], partner[rows])
                 batch[key] = other if camera is None else {**batch[key], camera: other[camera]}
-            batch = _to(batch, policy.device)
+            batch, batch_noise, batch_timesteps = move_data_to_device(
+                (batch, noise[rows], timesteps[rows]), policy.device
+            )
             with torch.no_grad():
-                value = policy.compute_loss(
-                    batch, noise[rows].to(policy.device), timesteps[rows].to(policy.device)
-                )
+                value = policy.compute_loss(batch, batch_noise, batch_timesteps)
             total += float(value) * len(rows)
         loss[name] = total / len(actions)
     return {"windows": len(actions), "episodes": len(episodes.unique()), "loss": loss}
@@ -180,18 +180,10 @@ def _partners(episodes: torch.Tensor, generator: torch.Generator) -> torch.Tenso
 
 
 def _index(batch: Any, rows: torch.Tensor) -> Any:
-    if isinstance(batch, dict):
-        return {k: _index(v, rows) for k, v in batch.items()}
-    return batch[rows]
+    return apply_to_collection(batch, torch.Tensor, lambda tensor: tensor[rows])
 
 
 def _concat(parts: list[Any]) -> Any:
     if isinstance(parts[0], dict):
         return {k: _concat([p[k] for p in parts]) for k in parts[0]}
     return torch.cat(parts)
-
-
-def _to(batch: Any, device: torch.device) -> Any:
-    if isinstance(batch, dict):
-        return {k: _to(v, device) for k, v in batch.items()}
-    return batch.to(device)

@@ -26,11 +26,12 @@ from cage.constants import (
 from cage.data import shards
 from cage.data.actions import pose10_to_matrix
 from cage.data.augment import Augmenter, center_crop, eval_transform, preprocess_frames
-from cage.data.datamodule import DemoDataModule, EpochDataLoader, split_episodes
+from cage.data.datamodule import DemoDataModule, split_episodes
 from cage.data.shards import ShardError, iter_episodes, resolve_shards, write_shards
 from cage.data.sources.synthetic import synthetic_episodes
 from cage.data.spec import DataSpec
-from cage.data.windows import plan_rank, split_for_worker, window_indices
+from cage.data.stream import EpochDataLoader
+from cage.data.windows import moving_frames, plan_rank, split_for_worker, window_indices
 
 NUM_EPISODES, NUM_FRAMES = 6, 8
 SPEC = DataSpec(
@@ -313,3 +314,59 @@ def test_fit_takes_spec_from_the_policy_and_epochs_from_the_trainer(shard_dir):
         assert sorted(module.seen[("train", epoch)]) == sorted(everything)
         assert set(module.seen[("val", epoch)]) == val
     assert module.seen[("train", 0)] != module.seen[("train", 1)]
+
+
+def _pose(x=0.0, yaw=0.0, width=0.08):
+    """A (10,) pose at (0.5 + x, 0, 0.2), turned by yaw about z."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([0.5 + x, 0.0, 0.2, c, -s, 0.0, s, c, 0.0, width], dtype=np.float32)
+
+
+def test_moving_frames_keeps_what_moved_since_the_last_kept_frame():
+    step = np.pi / 24
+    proprio = np.stack([
+        _pose(),                                     # 0 kept: the first frame
+        _pose(x=0.003),                              # 1 3 mm: dropped
+        _pose(x=0.006),                              # 2 6 mm from frame 0 (small steps add up): kept
+        _pose(x=0.006),                              # 3 a still hold: dropped
+        _pose(x=0.006, yaw=step + 0.01),             # 4 turned more than pi / 24: kept
+        _pose(x=0.006, yaw=step + 0.01, width=0.084),  # 5 width 4 mm: dropped
+        _pose(x=0.006, yaw=step + 0.01, width=0.086),  # 6 width 6 mm: kept
+        _pose(x=0.006, yaw=2 * step, width=0.086),   # 7 turned less than pi / 24: dropped
+    ])  # fmt: skip
+    assert moving_frames(proprio, 0.005, step, 0.005).tolist() == [0, 2, 4, 6]
+    assert moving_frames(proprio, 0.0, 0.0, 0.0).tolist() == [0, 1, 2, 4, 5, 6, 7]  # holds only
+    assert moving_frames(proprio[:1], 0.005, step, 0.005).tolist() == [0]
+
+
+def test_frame_filter_serves_windows_over_the_kept_frames(tmp_path):
+    episodes = list(synthetic_episodes(4, frames_per_episode=10, image_size=32, seed=5))
+    for episode in episodes:  # the gripper holds still over frames 3-6, as an expert does at a grasp
+        episode.proprio[4:7] = episode.proprio[3]
+    write_shards(episodes, tmp_path / "set", episodes_per_shard=2, progress=False)
+    raw = {e["index"]: episode for e, episode in iter_episodes(resolve_shards(tmp_path / "set"))}
+    kept = {i: moving_frames(episode.proprio, 0.005, np.pi / 24, 0.005) for i, episode in raw.items()}
+    assert all(not {4, 5, 6} & set(frames.tolist()) for frames in kept.values())
+    datamodule = make_datamodule(tmp_path / "set", filter_frames=True, batch_size=3)
+    codec = datamodule.action_codec
+    for dataset, loader in ((datamodule.train_set, datamodule.train_dataloader()),
+                            (datamodule.val_set, datamodule.val_dataloader())):  # fmt: skip
+        assert dataset.num_windows == sum(len(kept[e]) for e in dataset.episodes)
+        served = set()
+        for batch in loader:
+            for i, (episode, t) in enumerate(
+                zip(batch[EPISODE_INDEX].tolist(), batch[FRAME_INDEX].tolist(), strict=True)
+            ):
+                served.add((episode, t))
+                frames = kept[episode]
+                row = int(np.flatnonzero(frames == t)[0])  # FRAME_INDEX is the recorded frame
+                obs, action, _ = window_indices(len(frames), row, SPEC.obs_horizon, SPEC.action_horizon)
+                decoded = codec.decode(batch[ACTION][i], batch[REFERENCE_POSE][i])
+                assert torch.allclose(
+                    decoded, torch.from_numpy(raw[episode].action[frames[action]]), atol=1e-5
+                )
+                proprio = codec.decode(batch[PROPRIO][i], batch[REFERENCE_POSE][i])
+                assert torch.allclose(proprio, torch.from_numpy(raw[episode].proprio[frames[obs]]), atol=1e-5)
+        assert served == {(e, int(t)) for e in dataset.episodes for t in kept[e]}
+    with pytest.raises(ValueError, match="frame_filter_thresholds"):
+        DemoDataModule(str(tmp_path / "set"), filter_frames=True, frame_filter_thresholds=(0.005, -1.0, 0.0))

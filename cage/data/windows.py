@@ -3,7 +3,9 @@
 A window is one training sample, anchored at frame t ("now"): observation frames t-T_o+1..t (clipped
 at 0, i.e. the first frame repeats) and actions t..t+T_a-1 (clipped at T-1: the last action repeats and
 ``ACTION_IS_PAD`` marks the repeats), as in the official CAGE and RISE code. There is one window per
-frame. Windows are cut from an episode decoded once (`DecodedEpisode`), never re-decoded per window.
+frame, or, with the official frame filter (`moving_frames`), one per kept frame, windows then running over
+consecutive kept frames. Windows are cut from an episode decoded once (`DecodedEpisode`), never re-decoded
+per window.
 """
 
 from __future__ import annotations
@@ -11,7 +13,7 @@ from __future__ import annotations
 import math
 import random
 from collections.abc import Iterable, Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, TypeVar
 
 import numpy as np
@@ -29,7 +31,7 @@ from cage.constants import (
     PROPRIO,
     REFERENCE_POSE,
 )
-from cage.data.actions import ActionCodec, change_frame, invert_pose, pose10_to_matrix
+from cage.data.actions import ActionCodec, change_frame, invert_pose, pose10_to_matrix, rot6d_to_matrix
 from cage.data.augment import preprocess_frames
 from cage.data.episode import Episode
 from cage.data.spec import DataSpec
@@ -55,6 +57,38 @@ def window_indices(
     return obs, np.minimum(wanted, num_frames - 1), wanted > num_frames - 1
 
 
+def moving_frames(
+    proprio: np.ndarray, min_translation: float, min_rotation: float, min_width: float
+) -> np.ndarray:
+    """The frames that moved since the last kept one: the official CAGE / RISE frame filter.
+
+    Frame 0 is kept; a later frame is kept when, since the last kept frame, its TCP moved more than
+    ``min_translation`` metres, turned more than ``min_rotation`` radians (the angle of the relative
+    rotation) or its gripper width changed more than ``min_width`` metres. The official code uses
+    5 mm, pi / 24 and 5 mm; it drops the frames where a teleoperator (or an expert) holds still.
+
+    Args:
+        proprio: (T, 10) measured poses, xyz + rot6d + width.
+
+    Returns:
+        int64 (K,) the kept frames, increasing, K >= 1.
+    """
+    xyz, width = proprio[:, :3].astype(np.float64), proprio[:, 9].astype(np.float64)
+    rotation = rot6d_to_matrix(torch.from_numpy(proprio[:, 3:9].astype(np.float64))).numpy()  # (T, 3, 3)
+    # cos(angle of R_a^T R_b) = (trace(R_a^T R_b) - 1) / 2, and trace(R_a^T R_b) = sum(R_a * R_b).
+    min_trace = 2.0 * np.cos(min_rotation) + 1.0
+    kept = [0]
+    for t in range(1, len(proprio)):
+        last = kept[-1]
+        if (
+            np.linalg.norm(xyz[t] - xyz[last]) > min_translation
+            or float((rotation[t] * rotation[last]).sum()) < min_trace
+            or abs(width[t] - width[last]) > min_width
+        ):
+            kept.append(t)
+    return np.asarray(kept, dtype=np.int64)
+
+
 @dataclass
 class DecodedEpisode:
     """One episode in the form windows are cut from, decoded once per pass.
@@ -68,6 +102,7 @@ class DecodedEpisode:
         depth_scale: depth units per metre.
         intrinsics: camera -> float32 (3, 3).
         extrinsics: camera -> float32 (4, 4) camera-to-base, for the depth cameras and the action frame.
+        recorded_frames: int64 (T,) the recorded frame each row comes from (``arange(T)`` until `select`).
     """
 
     index: int
@@ -78,6 +113,7 @@ class DecodedEpisode:
     depth_scale: float
     intrinsics: dict[str, torch.Tensor]
     extrinsics: dict[str, torch.Tensor]
+    recorded_frames: torch.Tensor
 
     @classmethod
     def from_episode(cls, index: int, episode: Episode, spec: DataSpec, depth_scale: float) -> DecodedEpisode:
@@ -108,6 +144,19 @@ class DecodedEpisode:
             depth_scale=depth_scale,
             intrinsics=matrices(episode.intrinsics, spec.depth_cameras),
             extrinsics=extrinsics,
+            recorded_frames=torch.arange(len(proprio)),
+        )
+
+    def select(self, frames: np.ndarray) -> DecodedEpisode:
+        """The episode made of some of its rows, in the given order (the frames a filter keeps)."""
+        rows = torch.from_numpy(np.asarray(frames, dtype=np.int64))
+        return replace(
+            self,
+            images={c: x[rows] for c, x in self.images.items()},
+            proprio=self.proprio[rows],
+            action=self.action[rows],
+            depth={c: d[rows.numpy()] for c, d in self.depth.items()},
+            recorded_frames=self.recorded_frames[rows],
         )
 
     @property
@@ -115,14 +164,15 @@ class DecodedEpisode:
         return len(self.proprio)
 
     def window(self, t: int, spec: DataSpec) -> dict[str, Any]:
-        """The unbatched, un-normalized sample anchored at frame ``t``.
+        """The unbatched, un-normalized sample anchored at row ``t``.
 
         Returns:
             ``IMAGES``: camera -> uint8 (T_o, 3, R, R) (cropped to S by augmentation or centre crop);
             ``PROPRIO`` (T_o, 10) and ``ACTION`` (T_a, 10) in the robot frame (or ``spec.action_frame``);
-            ``ACTION_IS_PAD`` (T_a,); ``EPISODE_INDEX``, ``FRAME_INDEX``; with depth cameras also ``DEPTH``
-            camera -> float32 (T_o, H, W) metres and ``INTRINSICS`` (3, 3); ``EXTRINSICS`` camera ->
-            (4, 4) for the depth cameras and the action frame, where known.
+            ``ACTION_IS_PAD`` (T_a,); ``EPISODE_INDEX``, ``FRAME_INDEX`` (the recorded frame of row
+            ``t``); with depth cameras also ``DEPTH`` camera -> float32 (T_o, H, W) metres and
+            ``INTRINSICS`` (3, 3); ``EXTRINSICS`` camera -> (4, 4) for the depth cameras and the action
+            frame, where known.
         """
         obs, act, is_pad = window_indices(self.num_frames, t, spec.obs_horizon, spec.action_horizon)
         obs_t, act_t = torch.from_numpy(obs), torch.from_numpy(act)
@@ -132,7 +182,7 @@ class DecodedEpisode:
             ACTION: self.action[act_t],
             ACTION_IS_PAD: torch.from_numpy(is_pad),
             EPISODE_INDEX: self.index,
-            FRAME_INDEX: t,
+            FRAME_INDEX: int(self.recorded_frames[t]),
         }
         if self.depth:
             sample[DEPTH] = {

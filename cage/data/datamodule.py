@@ -232,9 +232,11 @@ class DemoDataModule(L.LightningDataModule):
             for episode, proprio in read_proprio(shard_set).items()
         }
         kept, recorded = sum(map(len, frames.values())), sum(e["num_frames"] for e in shard_set.episodes)
+        translation, rotation, width = self.frame_filter_thresholds
         rank_zero_info(
             f"{shard_set.manifest_path.parent}: the frame filter keeps {kept} of {recorded} frames "
-            f"({kept / recorded:.0%}); thresholds {self.frame_filter_thresholds}"
+            f"({kept / recorded:.0%}): those that moved > {translation:g} m, turned > {rotation:.4g} rad or "
+            f"changed width > {width:g} m since the last kept one"
         )
         return frames
 

@@ -4,6 +4,7 @@ import collections
 import json
 import random
 import shutil
+import tarfile
 from types import SimpleNamespace
 
 import lightning as L
@@ -27,6 +28,7 @@ from cage.data import shards
 from cage.data.actions import pose10_to_matrix
 from cage.data.augment import Augmenter, center_crop, eval_transform, preprocess_frames
 from cage.data.datamodule import DemoDataModule, split_episodes
+from cage.data.manifest import read_proprio
 from cage.data.shards import ShardError, iter_episodes, resolve_shards, write_shards
 from cage.data.sources.synthetic import synthetic_episodes
 from cage.data.spec import DataSpec
@@ -370,3 +372,17 @@ def test_frame_filter_serves_windows_over_the_kept_frames(tmp_path):
         assert served == {(e, int(t)) for e in dataset.episodes for t in kept[e]}
     with pytest.raises(ValueError, match="frame_filter_thresholds"):
         DemoDataModule(str(tmp_path / "set"), filter_frames=True, frame_filter_thresholds=(0.005, -1.0, 0.0))
+
+
+def test_read_proprio_names_the_shard_and_episode(shard_dir, tmp_path):
+    shard_set = resolve_shards(shard_dir)
+    proprio = read_proprio(shard_set)
+    assert sorted(proprio) == list(range(NUM_EPISODES)) and proprio[0].shape == (NUM_FRAMES, 10)
+    broken = shutil.copytree(shard_dir, tmp_path / "set")
+    shard = broken / "shard-000001.tar"
+    with tarfile.open(shard_dir / "shard-000001.tar") as source, tarfile.open(shard, "w") as target:
+        for member in source.getmembers():
+            if not member.name.endswith("proprio.npy") or member.name.startswith("ep000003"):
+                target.addfile(member, source.extractfile(member))
+    with pytest.raises(ShardError, match=r"shard-000001\.tar: episode ep000002 has no 'proprio\.npy'"):
+        read_proprio(resolve_shards(broken))

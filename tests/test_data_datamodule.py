@@ -28,7 +28,7 @@ from cage.data import shards
 from cage.data.actions import pose10_to_matrix
 from cage.data.augment import Augmenter, center_crop, eval_transform, preprocess_frames
 from cage.data.datamodule import DemoDataModule, split_episodes
-from cage.data.manifest import read_proprio
+from cage.data.manifest import verify_shards
 from cage.data.shards import ShardError, iter_episodes, resolve_shards, write_shards
 from cage.data.sources.synthetic import synthetic_episodes
 from cage.data.spec import DataSpec
@@ -374,9 +374,9 @@ def test_frame_filter_serves_windows_over_the_kept_frames(tmp_path):
         DemoDataModule(str(tmp_path / "set"), filter_frames=True, frame_filter_thresholds=(0.005, -1.0, 0.0))
 
 
-def test_read_proprio_names_the_shard_and_episode(shard_dir, tmp_path):
+def test_verify_shards_reads_proprio_and_names_the_shard_and_episode(shard_dir, tmp_path):
     shard_set = resolve_shards(shard_dir)
-    proprio = read_proprio(shard_set)
+    proprio = verify_shards(shard_set, SPEC.cameras)
     assert sorted(proprio) == list(range(NUM_EPISODES)) and proprio[0].shape == (NUM_FRAMES, 10)
     broken = shutil.copytree(shard_dir, tmp_path / "set")
     shard = broken / "shard-000001.tar"
@@ -385,4 +385,4 @@ def test_read_proprio_names_the_shard_and_episode(shard_dir, tmp_path):
             if not member.name.endswith("proprio.npy") or member.name.startswith("ep000003"):
                 target.addfile(member, source.extractfile(member))
     with pytest.raises(ShardError, match=r"shard-000001\.tar: episode ep000002 has no 'proprio\.npy'"):
-        read_proprio(resolve_shards(broken))
+        verify_shards(resolve_shards(broken), SPEC.cameras)

@@ -25,7 +25,6 @@ from cage.data.manifest import (
     box_in_camera_frame,
     check_action_frame,
     check_cameras,
-    read_proprio,
     resolve_shards,
     verify_shards,
 )
@@ -155,7 +154,7 @@ class DemoDataModule(L.LightningDataModule):
         check_cameras(shard_set, spec.cameras, spec.depth_cameras)
         if spec.action_frame is not None:
             check_action_frame(shard_set, spec.action_frame)
-        verify_shards(shard_set, spec.cameras, spec.depth_cameras)
+        proprio = verify_shards(shard_set, spec.cameras, spec.depth_cameras)
         self.manifest = shard_set.manifest
         bounds = self._bounds(shard_set, spec.action_frame)
         self.action_codec = ActionCodec(spec.action_representation, *bounds)
@@ -167,7 +166,7 @@ class DemoDataModule(L.LightningDataModule):
             batch_size=self.batch_size,
             rank=rank,
             world_size=world_size,
-            frames=self._kept_frames(shard_set) if self.filter_frames else None,
+            frames=self._kept_frames(shard_set, proprio) if self.filter_frames else None,
         )
         augmenter = Augmenter(
             spec.image_size,
@@ -226,10 +225,9 @@ class DemoDataModule(L.LightningDataModule):
             )
         return spec
 
-    def _kept_frames(self, shard_set: ShardSet) -> dict[int, np.ndarray]:
+    def _kept_frames(self, shard_set: ShardSet, proprio: dict[int, np.ndarray]) -> dict[int, np.ndarray]:
         frames = {
-            episode: moving_frames(proprio, *self.frame_filter_thresholds)
-            for episode, proprio in read_proprio(shard_set).items()
+            episode: moving_frames(poses, *self.frame_filter_thresholds) for episode, poses in proprio.items()
         }
         kept, recorded = sum(map(len, frames.values())), sum(e["num_frames"] for e in shard_set.episodes)
         translation, rotation, width = self.frame_filter_thresholds

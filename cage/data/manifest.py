@@ -218,19 +218,34 @@ def box_in_camera_frame(
     return in_camera.min(axis=1), in_camera.max(axis=1)
 
 
-def verify_shards(shard_set: ShardSet, cameras: Collection[str], depth_cameras: Collection[str] = ()) -> None:
+def verify_shards(
+    shard_set: ShardSet, cameras: Collection[str], depth_cameras: Collection[str] = ()
+) -> dict[int, np.ndarray]:
     """Cheap integrity check before training: read only the tar headers and compare them to the manifest.
 
     Catches a truncated or corrupt tar, a missing episode, and an episode missing frames of a camera
-    (or depth) that the spec asks for, without decoding any image.
+    (or depth) that the spec asks for, without decoding any image. The small ``proprio.npy`` members are
+    read in the same pass, for planning from poses (the frame filter) without a second scan of the tars.
+
+    Returns:
+        episode index -> float32 (T, 10) proprio of the selected episodes.
     """
+    proprio: dict[int, np.ndarray] = {}
     for shard in shard_set.shards:
+        entries = [e for e in shard_set.episodes if e["shard"] == shard.name]
         try:
             with tarfile.open(shard, "r:") as tar:
-                members = _count_members(tar.getnames())
+                names = tar.getnames()
+                by_name = {member.name: member for member in tar.getmembers()}
+                raw = {
+                    e["key"]: tar.extractfile(by_name[name]).read()
+                    for e in entries
+                    if (name := f"{e['key']}.proprio.npy") in by_name
+                }
         except (tarfile.TarError, OSError, EOFError) as exc:
             raise ShardError(f"{shard}: corrupt or truncated tar ({exc})") from exc
-        for entry in (e for e in shard_set.episodes if e["shard"] == shard.name):
+        members = _count_members(names)
+        for entry in entries:
             key, num_frames = entry["key"], entry["num_frames"]
             for file in (*POSE_FILES, *(f"intrinsics.{c}.npy" for c in depth_cameras)):
                 if not members[(key, file)]:
@@ -242,39 +257,14 @@ def verify_shards(shard_set: ShardSet, cameras: Collection[str], depth_cameras: 
                         f"{shard}: episode {key} has {members[(key, stream)]} '{stream}' frames; the spec "
                         f"needs them and {shard_set.manifest_path} says {num_frames}"
                     )
-
-
-def read_proprio(shard_set: ShardSet) -> dict[int, np.ndarray]:
-    """Episode index -> float32 (T, 10) proprio of the selected episodes, read without decoding any image.
-
-    Only the tar headers and the small ``proprio.npy`` members are read, so planning from poses (the
-    frame filter) costs about what `verify_shards` does.
-    """
-    proprio: dict[int, np.ndarray] = {}
-    for shard in shard_set.shards:
-        entries = [e for e in shard_set.episodes if e["shard"] == shard.name]
-        try:
-            with tarfile.open(shard, "r:") as tar:
-                members = {member.name: member for member in tar.getmembers()}
-                raw = {
-                    e["key"]: tar.extractfile(members[name]).read()
-                    for e in entries
-                    if (name := f"{e['key']}.proprio.npy") in members
-                }
-        except (tarfile.TarError, OSError, EOFError) as exc:
-            raise ShardError(f"{shard}: corrupt or truncated tar ({exc})") from exc
-        for entry in entries:
-            key = entry["key"]
-            if key not in raw:
-                raise ShardError(f"{shard}: episode {key} has no 'proprio.npy' (truncated or incomplete?)")
             try:
                 array = np.load(io.BytesIO(raw[key]), allow_pickle=False)
             except ValueError as exc:
                 raise ShardError(f"{shard}: episode {key} has an unreadable 'proprio.npy' ({exc})") from exc
-            if array.shape != (entry["num_frames"], 10):
+            if array.shape != (num_frames, 10):
                 raise ShardError(
                     f"{shard}: episode {key} 'proprio.npy' has shape {array.shape}; "
-                    f"{shard_set.manifest_path} says {entry['num_frames']} frames of 10 values"
+                    f"{shard_set.manifest_path} says {num_frames} frames of 10 values"
                 )
             proprio[entry["index"]] = array
     return proprio

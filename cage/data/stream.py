@@ -91,14 +91,9 @@ class WindowStream(IterableDataset):
         self.shard_set, self.spec, self.codec = shard_set, spec, codec
         self.episodes = sorted(episodes)
         self.batch_size, self.rank, self.world_size = batch_size, rank, world_size
-        self.shuffle, self.shuffle_buffer, self.augmenter, self.seed = (
-            shuffle,
-            shuffle_buffer,
-            augmenter,
-            seed,
-        )
+        self.shuffle, self.shuffle_buffer = shuffle, shuffle_buffer
+        self.augmenter, self.seed, self.frames = augmenter, seed, frames
         self.epoch = 0
-        self.frames = frames
         self._entries = entries
         self._paths = {path.name: path for path in shard_set.shards}
 

@@ -21,20 +21,22 @@ $(VENV)/.installed: pyproject.toml Makefile
 test: install
 	$(PY) -m pytest -q $(PYTEST_ARGS)
 
-# The main job on the built-in simulated benchmark: 50 scripted Transport demonstrations, the CPU preset
-# of CAGE trained on them, closed-loop evaluation at L0, L1 (background, object, camera) and L2, and which
-# of its inputs the trained policy uses (held-out episodes).
-DEMO_EPOCHS ?= 22
-DEMO_POLICY = "$$(ls -td $(DEMO_DIR)/runs/*/*/policy | head -1)"
+# The main job on the built-in simulated benchmark: 100 scripted Transport demonstrations, make demo's CPU
+# preset of CAGE (a small keypoint CNN, the causal perceiver, the Attn-UNet) trained on them, its learning
+# curve (closed-loop L0 success of the kept checkpoints), the evaluation at L0, L1 (background, object,
+# camera) and L2, and which of its inputs the trained policy uses (held-out episodes).
+DEMO_EPISODES ?= 100
+DEMO_RUN = "$$(ls -td $(DEMO_DIR)/runs/*/*/ | head -1)"
 demo: install
-	$(CAGE) data generate --task transport --episodes 50 --workers 2 --image_size 128 \
+	$(CAGE) data generate --task transport --episodes $(DEMO_EPISODES) --workers 2 --image_size 128 \
 		--out $(DEMO_DIR)/shards --overwrite true
 	$(CAGE) fit --config experiments/transport.yaml --config experiments/presets/cpu.yaml \
-		--data.shards $(DEMO_DIR)/shards --trainer.max_epochs $(DEMO_EPOCHS) \
+		--config experiments/presets/cpu_cnn.yaml --data.shards $(DEMO_DIR)/shards \
 		--trainer.default_root_dir $(DEMO_DIR)/runs
-	$(CAGE) evaluate --ckpt $(DEMO_POLICY) --task transport \
+	$(CAGE) curve --run $(DEMO_RUN) --task transport --trials 6 --out $(DEMO_DIR)/curve
+	$(CAGE) evaluate --ckpt $(DEMO_RUN)policy --task transport \
 		--levels default --trials 15 --out $(DEMO_DIR)/evaluation
-	$(CAGE) reliance --ckpt $(DEMO_POLICY) --shards $(DEMO_DIR)/shards \
+	$(CAGE) reliance --ckpt $(DEMO_RUN)policy --shards $(DEMO_DIR)/shards \
 		--out $(DEMO_DIR)/evaluation/reliance.json
 
 # Inference latency of CAGE, DP and RISE-lite at full size on this machine, as ratios to DP (a few minutes

@@ -15,9 +15,8 @@ from lightning.pytorch.loggers import MLFlowLogger
 from lightning.pytorch.utilities import rank_zero_info
 
 from cage import tracking
-from cage.constants import ACTION
+from cage.constants import ACTION, CONFIG_FILENAME
 
-CONFIG_FILENAME = "config.yaml"
 RECORDED_KEYS = ("seed_everything", "trainer", "data", "model", "ckpt_path")
 
 

@@ -15,6 +15,8 @@
   evaluation in the simulator, stage-wise success per generalization level (`cage.evaluation`); the
   results are recorded on the policy's MLflow run, at the training step of its weights. POLICY: a
   folder, ``runs:/...`` or ``models:/...``.
+- ``cage curve --run RUN --task transport [--trials 6]``: the learning curve, closed-loop success of the
+  checkpoints a run kept against training steps (`cage.evaluation.curve`), logged on the run.
 - ``cage reliance --ckpt POLICY --shards DIR [--split val]``: how much the policy's denoising loss depends
   on each input (images per camera, proprioception), each swapped with another episode's
   (`cage.evaluation.reliance`).
@@ -24,22 +26,14 @@
 
 from __future__ import annotations
 
-import importlib
 import json
+import os
 import sys
 import warnings
 from pathlib import Path
-from typing import Any
 
-import torch
-from jsonargparse import lazy_instance
-from lightning.pytorch.cli import LightningCLI
-from lightning.pytorch.loggers import MLFlowLogger
-
-from cage.callbacks import ExportPolicy, SamplesPerSecond, TrackedConfig
-from cage.data.datamodule import DemoDataModule
-from cage.policies.base import DiffusionPolicy
-from cage.tracking import check_tracking_uri, default_tracking_uri
+from cage.training import CageCLI, MetaCLI, describe
+from cage.utils import limit_threads
 
 EXTRA_COMMANDS = {
     "describe": "parameter counts of the configured policy (offline, meta device)",
@@ -47,74 +41,16 @@ EXTRA_COMMANDS = {
     "`cage data positions --shards DIR --out FILE`: the demonstrations' starts",
     "export": "a training checkpoint as a policy folder: `cage export --ckpt RUN/checkpoints/last.ckpt`",
     "evaluate": "closed-loop evaluation in cage.sim: `cage evaluate --ckpt POLICY --task transport`",
+    "curve": "closed-loop success of a run's kept checkpoints: `cage curve --run RUN --task transport`",
     "reliance": "which inputs a policy uses: `cage reliance --ckpt POLICY --shards DIR` (offline)",
     "study": "registry studies: `cage study list | run NAME [--preset smoke|cpu|paper] | report NAME`",
 }
 
 
-class CageCLI(LightningCLI):
-    """LightningCLI with cage's defaults: MLflow logging (config, tags, metrics, checkpoints), policy
-    export and registration. An unreachable tracking server fails before anything runs."""
-
-    def __init__(self, args: list[str] | None = None, run: bool = True, **kwargs: Any) -> None:
-        super().__init__(
-            DiffusionPolicy,
-            DemoDataModule,
-            subclass_mode_model=True,
-            save_config_callback=TrackedConfig,
-            trainer_defaults={
-                "default_root_dir": "runs",
-                "logger": lazy_instance(
-                    MLFlowLogger, experiment_name="cage", tracking_uri=default_tracking_uri(), log_model=True
-                ),
-                "callbacks": [SamplesPerSecond(), ExportPolicy()],
-            },
-            args=args,
-            run=run,
-            **kwargs,
-        )
-
-    def instantiate_classes(self) -> None:
-        super().instantiate_classes()
-        for logger in self.trainer.loggers:
-            if isinstance(logger, MLFlowLogger):
-                check_tracking_uri(logger._tracking_uri)
-
-
-class _MetaCLI(CageCLI):
-    """Parses exactly like `CageCLI` but builds only the model, on the meta device."""
-
-    def instantiate_classes(self) -> None:
-        # Only the model: the trainer's logger would open the MLflow store.
-        config = self.config["model"]
-        module_name, _, class_name = config["class_path"].rpartition(".")
-        policy_cls = getattr(importlib.import_module(module_name), class_name)
-        with torch.device("meta"):
-            self.model = policy_cls(**config["init_args"].as_dict())
-
-
-def describe(model: torch.nn.Module) -> dict[str, Any]:
-    """Trainable and total parameters per top-level component and overall (shared tensors once)."""
-    components: dict[str, dict[str, int]] = {}
-    seen: set[int] = set()
-    for name, child in model.named_children():
-        counts = {"trainable": 0, "total": 0}
-        for param in child.parameters():
-            if id(param) in seen:
-                continue
-            seen.add(id(param))
-            counts["total"] += param.numel()
-            counts["trainable"] += param.numel() if param.requires_grad else 0
-        if counts["total"]:
-            components[name] = counts
-    for name, param in model.named_parameters(recurse=False):
-        n = param.numel()
-        components[name] = {"trainable": n if param.requires_grad else 0, "total": n}
-    return {
-        "components": components,
-        "trainable": sum(c["trainable"] for c in components.values()),
-        "total": sum(c["total"] for c in components.values()),
-    }
+THREADS_HELP = (
+    "CPU threads for torch and the software renderer (default: all cores); beside a training on a small "
+    "machine, give each job its share"
+)
 
 
 def describe_main(argv: list[str]) -> int:
@@ -127,7 +63,7 @@ def describe_main(argv: list[str]) -> int:
         return 0
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="LightningCLI's args parameter")
-        cli = _MetaCLI(args=args, run=False, seed_everything_default=False)
+        cli = MetaCLI(args=args, run=False, seed_everything_default=False)
     report = describe(cli.model)
     if as_json:
         print(json.dumps(report, indent=2))
@@ -188,9 +124,11 @@ def evaluate_main(argv: list[str]) -> int:
     parser.add_argument(
         "--tracking_uri", type=str | None, default=None, help="MLflow store of runs:/ and models:/ URIs"
     )
+    parser.add_argument("--threads", type=int | None, default=None, help=THREADS_HELP)
     # Every other option comes from evaluate's signature and docstring.
     parser.add_function_arguments(evaluate, skip={"policy_folder"})
     options = parser.parse_args(argv).as_dict()
+    limit_threads(options.pop("threads"))
     ckpt, track, uri = options.pop("ckpt"), options.pop("track"), options.pop("tracking_uri")
     if options["out"] is None and ckpt.startswith(("runs:/", "models:/")):
         name = safe_file_name(ckpt.split(":/", 1)[1].replace("/", "-"))
@@ -228,12 +166,32 @@ def reliance_main(argv: list[str]) -> int:
     parser.add_argument(
         "--tracking_uri", type=str | None, default=None, help="MLflow store of runs:/ and models:/ URIs"
     )
+    parser.add_argument("--threads", type=int | None, default=None, help=THREADS_HELP)
     parser.add_function_arguments(policy_reliance, skip={"policy_folder"})
     options = parser.parse_args(argv).as_dict()
+    limit_threads(options.pop("threads"))
     ckpt, uri = options.pop("ckpt"), options.pop("tracking_uri")
     with tracking.resolve_policy(ckpt, uri) as (folder, _):
         result = policy_reliance(folder, **options)
     print(format_reliance(result))
+    return 0
+
+
+def curve_main(argv: list[str]) -> int:
+    """``cage curve --run RUN --task TASK [--trials 6] [--level L0] [--out DIR] [--threads N]``."""
+    from jsonargparse import ArgumentParser
+
+    from cage.evaluation.curve import format_curve, learning_curve
+
+    parser = ArgumentParser(
+        prog="cage curve", description="Closed-loop success of a run's checkpoints against steps."
+    )
+    parser.add_argument("--threads", type=int | None, default=None, help=THREADS_HELP)
+    parser.add_function_arguments(learning_curve)
+    options = parser.parse_args(argv).as_dict()
+    limit_threads(options.pop("threads"))
+    document = learning_curve(**options)
+    print(format_curve(document))
     return 0
 
 
@@ -250,20 +208,36 @@ def study_main(argv: list[str]) -> int:
     return 0
 
 
+# What a user's input can raise: a missing path, a bad shard or level file, an unreachable tracking
+# server, a checkpoint of another policy class. Each of cage's messages names the file and the field.
+USER_ERRORS = (OSError, ValueError, KeyError, TypeError)
+DEBUG_FLAG, DEBUG_VARIABLE = "--debug", "CAGE_DEBUG"
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run a ``cage`` command; a user's error is one line on stderr and exit status 2, no traceback.
+
+    ``--debug`` (anywhere on the command line) or ``CAGE_DEBUG=1`` lets the exception through instead.
+    """
     from cage.study import RegistryError, StudyError
     from cage.tracking import TrackingError
 
+    args = sys.argv[1:] if argv is None else list(argv)
+    debug = DEBUG_FLAG in args or os.environ.get(DEBUG_VARIABLE, "") not in ("", "0")
     try:
-        return _dispatch(argv)
-    except (RegistryError, StudyError, TrackingError) as error:
-        print(f"cage: error: {error}", file=sys.stderr)
+        return _dispatch(
+            [a for a in args if a != DEBUG_FLAG], from_sys_argv=argv is None and DEBUG_FLAG not in args
+        )
+    except (RegistryError, StudyError, TrackingError, *USER_ERRORS) as error:
+        if debug:
+            raise
+        message = error.args[0] if isinstance(error, KeyError) and error.args else error
+        print(f"cage: error: {message}", file=sys.stderr)
+        print(f"cage: ({DEBUG_FLAG} or {DEBUG_VARIABLE}=1 shows the traceback)", file=sys.stderr)
         return 2
 
 
-def _dispatch(argv: list[str] | None) -> int:
-    from_sys_argv = argv is None
-    argv = sys.argv[1:] if from_sys_argv else list(argv)
+def _dispatch(argv: list[str], from_sys_argv: bool = False) -> int:
     if argv and argv[0] == "describe":
         return describe_main(argv[1:])
     if argv and argv[0] == "data":
@@ -272,6 +246,8 @@ def _dispatch(argv: list[str] | None) -> int:
         return export_main(argv[1:])
     if argv and argv[0] == "evaluate":
         return evaluate_main(argv[1:])
+    if argv and argv[0] == "curve":
+        return curve_main(argv[1:])
     if argv and argv[0] == "reliance":
         return reliance_main(argv[1:])
     if argv and argv[0] == "study":
@@ -284,6 +260,7 @@ def _dispatch(argv: list[str] | None) -> int:
         print()
         if not argv:
             return 2
+    # LightningCLI warns when handed arguments that are also on the real command line.
     CageCLI(args=None if from_sys_argv else argv)
     return 0
 

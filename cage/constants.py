@@ -33,3 +33,6 @@ PROPRIO_DIM = 10
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
+
+# The resolved training config of a run, in its run folder and in every policy folder exported from it.
+CONFIG_FILENAME = "config.yaml"

@@ -36,6 +36,23 @@ def progress_bar(*args: Any, **kwargs: Any) -> tqdm:
     return tqdm(*args, **kwargs)
 
 
+def limit_threads(threads: int | None) -> None:
+    """Use at most ``threads`` CPU threads for torch and for Mesa's software renderer (None: leave as is).
+
+    Run beside a training on a small machine, an evaluation that takes every core for torch's
+    intra-op pool and llvmpipe's rasterizer slows both jobs several times over (oversubscription).
+    Call before the first render context is made: llvmpipe reads ``LP_NUM_THREADS`` then.
+    """
+    if threads is None:
+        return
+    if threads < 1:
+        raise ValueError(f"--threads must be >= 1, got {threads}")
+    import torch
+
+    torch.set_num_threads(threads)
+    os.environ["LP_NUM_THREADS"] = str(threads)
+
+
 def safe_file_name(name: str) -> str:
     """``name`` with every character outside ``[A-Za-z0-9_.-]`` replaced by ``_`` (levels, experiments)."""
     return re.sub(r"[^A-Za-z0-9_.-]", "_", name)

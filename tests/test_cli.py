@@ -20,15 +20,34 @@ def fit_args(shards: Path, *extra: str) -> list[str]:
 
 
 def test_fast_dev_run_through_cli(synthetic_shards: Path, tmp_path: Path) -> None:
-    main(
+    code = main(
         fit_args(
             synthetic_shards, "--trainer.fast_dev_run", "true", "--trainer.default_root_dir", str(tmp_path)
         )
     )
+    assert code == 0
+
+
+def test_a_users_error_is_one_line_naming_the_culprit(
+    tmp_path: Path, capsys: pytest.CaptureFixture, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    missing = tmp_path / "nope"
+    assert main(fit_args(missing, "--trainer.fast_dev_run", "true")) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert (
+        lines[0]
+        == f"cage: error: {missing} does not exist (data.shards: a shard folder, a glob or a pattern)"
+    )
+    assert len(lines) == 2 and "--debug" in lines[1]
+    assert main(["evaluate", "--ckpt", str(missing), "--task", "transport"]) == 2  # not a policy folder
+    assert "config.json" in capsys.readouterr().err
+    monkeypatch.setenv("CAGE_DEBUG", "1")
+    with pytest.raises(FileNotFoundError):
+        main(["evaluate", "--ckpt", str(missing), "--task", "transport"])
 
 
 def test_fit_exports_a_policy_that_reloads(synthetic_shards: Path, tmp_path: Path) -> None:
-    main(
+    assert main(
         fit_args(
             synthetic_shards,
             "--trainer.max_epochs", "1",
@@ -37,7 +56,7 @@ def test_fit_exports_a_policy_that_reloads(synthetic_shards: Path, tmp_path: Pat
             "--trainer.limit_val_batches", "1",
             "--trainer.default_root_dir", str(tmp_path),
         )
-    )  # fmt: skip
+    ) == 0  # fmt: skip
     exported = list(tmp_path.glob("*/*/policy"))
     assert len(exported) == 1, f"expected one exported policy under {tmp_path}, found {exported}"
     folder = exported[0]
@@ -49,12 +68,12 @@ def test_fit_exports_a_policy_that_reloads(synthetic_shards: Path, tmp_path: Pat
     last = folder.parent / "checkpoints" / "last.ckpt"
     checkpoint = torch.load(last, weights_only=True, map_location="cpu")
     assert "current_model_state" in checkpoint  # EMA: averaged weights in state_dict, live ones beside
-    main(fit_args(synthetic_shards, "--trainer.max_epochs", "2", "--trainer.limit_train_batches", "3",
+    assert main(fit_args(synthetic_shards, "--trainer.max_epochs", "2", "--trainer.limit_train_batches", "3",
                   "--trainer.limit_val_batches", "1", "--trainer.default_root_dir", str(tmp_path / "resumed"),
-                  "--ckpt_path", str(last)))  # fmt: skip
-    main(["validate", "--config", TRANSPORT, "--config", TINY, "--data.shards", str(synthetic_shards),
+                  "--ckpt_path", str(last))) == 0  # fmt: skip
+    assert main(["validate", "--config", TRANSPORT, "--config", TINY, "--data.shards", str(synthetic_shards),
           "--trainer.limit_val_batches", "1", "--trainer.default_root_dir", str(tmp_path / "validate"),
-          "--ckpt_path", str(last)])  # fmt: skip
+          "--ckpt_path", str(last)]) == 0  # fmt: skip
 
     policy = DiffusionPolicy.from_pretrained(folder)
     normalizer = json.loads((folder / "normalizer.json").read_text())
@@ -95,7 +114,12 @@ def test_print_config_shows_every_knob(capsys: pytest.CaptureFixture) -> None:
 
 def test_data_synthetic_command(tmp_path: Path) -> None:
     out = tmp_path / "syn"
-    main(["data", "synthetic", "--out", str(out), "--episodes", "2", "--frames", "6", "--image_size", "32"])
+    assert (
+        main(
+            ["data", "synthetic", "--out", str(out), "--episodes", "2", "--frames", "6", "--image_size", "32"]
+        )
+        == 0
+    )
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["num_episodes"] == 2
 
@@ -119,3 +143,15 @@ def test_ddp_two_processes_on_cpu(synthetic_shards: Path, tmp_path: Path) -> Non
     result = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert result.returncode == 0, result.stderr[-4000:]
     assert list(tmp_path.glob("*/*/policy/model.safetensors"))
+
+
+def test_no_import_circle_between_the_command_the_training_cli_and_the_studies() -> None:
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, cage.training, cage.study, cage.study.runner\n"
+        "print(sorted(m for m in ('cage.cli', 'cage.study') if m in sys.modules))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.split() == ["['cage.study']"]  # cage.cli (the dispatcher) is imported by nothing below it

@@ -124,14 +124,23 @@ def test_two_ranks_two_workers_cover_each_window_once_per_epoch(shard_dir):
     assert orders[0] != orders[1]
 
 
-def test_each_episode_decoded_once_per_pass(shard_dir):
+def test_each_episode_decoded_once_per_pass(shard_dir, monkeypatch):
+    decoded: list[tuple[str, int]] = []  # (episode key, frames decoded)
+    decode = shards.decode_record
+
+    def spy(record, shard_set, entry, cameras=None, depth_cameras=None):
+        episode = decode(record, shard_set, entry, cameras, depth_cameras)
+        decoded.append((entry["key"], episode.num_frames * len(episode.frames)))
+        return episode
+
+    monkeypatch.setattr(shards, "decode_record", spy)
     datamodule = make_datamodule(shard_dir, val_episodes=2)
     for dataset, loader in ((datamodule.train_set, datamodule.train_dataloader()),
                             (datamodule.val_set, datamodule.val_dataloader())):  # fmt: skip
-        shards.DECODE_COUNTER.clear()
+        decoded.clear()
         assert sum(len(b) for b in windows_of(loader)) >= len(dataset.episodes) * NUM_FRAMES
-        assert shards.DECODE_COUNTER["episodes"] == len(dataset.episodes)
-        assert shards.DECODE_COUNTER["frames"] == len(dataset.episodes) * NUM_FRAMES * len(SPEC.cameras)
+        assert len(decoded) == len({key for key, _ in decoded}) == len(dataset.episodes)
+        assert sum(frames for _, frames in decoded) == len(dataset.episodes) * NUM_FRAMES * len(SPEC.cameras)
 
 
 def test_batches_follow_the_contract_and_decode_back_to_the_episode(shard_dir, raw_episodes):

@@ -21,7 +21,7 @@ def describe_json(capsys: pytest.CaptureFixture, *configs: str) -> dict:
     args = ["describe"]
     for config in configs:
         args += ["--config", config]
-    main([*args, "--json"])
+    assert main([*args, "--json"]) == 0
     return json.loads(capsys.readouterr().out)
 
 
@@ -48,7 +48,7 @@ def test_describe_works_for_the_cpu_preset_and_prints_a_table(capsys: pytest.Cap
     encoder = report["components"]["encoder"]
     assert encoder["trainable"] == encoder["total"] > 0
     assert report["trainable"] == report["total"]
-    main(["describe", "--config", TRANSPORT])
+    assert main(["describe", "--config", TRANSPORT]) == 0
     table = capsys.readouterr().out
     assert "115,339,530" in table and "perceiver" in table
 

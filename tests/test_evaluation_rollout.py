@@ -240,3 +240,33 @@ def test_history_keeps_copies_of_reused_buffers() -> None:
     history.push({K.IMAGES: {"fixed": buffer}, K.PROPRIO: np.ones(10)})
     frames = history.batch()[K.IMAGES]["fixed"][0]
     assert frames[0].max() == 0 and frames[1].min() == 255
+
+
+class CameraFramePolicy(RecordingPolicy):
+    """RISE-lite's layout: its codec's box in the fixed camera's frame; it commands x = 0.7 m."""
+
+    data_spec = SimpleNamespace(depth_cameras=(), action_frame="fixed")
+    action_codec = ActionCodec("absolute", (-0.5, -0.5, 0.0), (0.5, 0.5, 1.0))  # rise_lite.yaml's box
+    data_manifest = {
+        "stats": {
+            "proprio": {"min": [0.32, -0.25, 0.02] + [0.0] * 7, "max": [0.74, 0.27, 0.30] + [0.08] * 7},
+            "action": {"min": [0.33, -0.24, 0.01] + [0.0] * 7, "max": [0.73, 0.26, 0.31] + [0.08] * 7},
+        }
+    }
+
+    def predict_action(self, obs: dict) -> torch.Tensor:
+        chunk = torch.from_numpy(np.repeat(obs[K.PROPRIO][:, -1:], self.action_horizon, axis=1)).clone()
+        chunk[..., 0] = 0.7
+        return chunk
+
+
+def test_a_camera_frame_policy_is_clipped_to_the_robot_frame_box_of_its_data() -> None:
+    env = FakeEnv()
+    rollout(CameraFramePolicy(), env, RolloutConfig(max_steps=3))
+    # The camera-frame box would cap robot x at 0.5 (the bug); the data's box reaches 0.74 + 0.05.
+    assert [round(float(c[0]), 4) for c in env.commands] == [0.7, 0.7, 0.7]
+    post = PostProcess.for_policy(CameraFramePolicy())
+    assert post.workspace_low == pytest.approx((0.27, -0.30, -0.04)) and post.workspace_high == pytest.approx(
+        (0.79, 0.32, 0.36)
+    )
+    assert post(np.array([0.9, 0.0, 0.1, *IDENTITY_6D, 0.05]))[0] == pytest.approx(0.79)

@@ -40,9 +40,9 @@ def test_evaluate_in_the_simulator_writes_every_artifact(policy_folder: Path, tm
 
 def test_cli_runs_an_evaluation(policy_folder: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     level = next(iter(load_levels("default")))
-    main(["evaluate", "--ckpt", str(policy_folder), "--task", "transport", "--trials", "1",
-          "--max_steps", "4", "--level_names", level, "--video", "false",
-          "--out", str(tmp_path)])  # fmt: skip
+    assert main(["evaluate", "--ckpt", str(policy_folder), "--task", "transport", "--trials", "1",
+                 "--max_steps", "4", "--level_names", level, "--video", "false",
+                 "--out", str(tmp_path)]) == 0  # fmt: skip
     results = json.loads((tmp_path / "results.json").read_text())
     assert list(results["levels"]) == [level] and not (tmp_path / "videos").exists()
     assert level in capsys.readouterr().out  # the summary table

@@ -1,10 +1,11 @@
-"""ResNet encoders with GroupNorm and spatial softmax (Diffusion Policy's image encoder)."""
+"""Keypoint encoders: ResNets with GroupNorm and spatial softmax (Diffusion Policy), the small CNN."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 
+from cage.nn.convnet import ConvNetEncoder, conv_trunk
 from cage.nn.resnet import ResNetEncoder, SpatialSoftmax, resnet_trunk
 
 
@@ -53,3 +54,23 @@ def test_encoder_gives_one_token_per_camera_and_frame_and_trains() -> None:
         encoder({"fixed": images["fixed"]})
     with pytest.raises(ValueError, match="out_dim=7"):
         ResNetEncoder(["fixed"], resnet="resnet18", out_dim=7)
+
+
+def test_keypoint_cnn_keeps_a_quarter_of_the_input_side_and_trains() -> None:
+    torch.manual_seed(0)
+    trunk = conv_trunk((8, 16, 16))
+    assert trunk(torch.zeros(2, 3, 84, 84)).shape == (2, 16, 21, 21)  # keypoints over 21 x 21, not 3 x 3
+    encoder = ConvNetEncoder(["fixed", "in_hand"], channels=(8, 16, 16), out_dim=12)
+    images = {c: torch.randint(0, 255, (2, 3, 3, 32, 32), dtype=torch.uint8) for c in ("fixed", "in_hand")}
+    tokens = encoder(images)
+    assert tokens.shape == (2, 2, 3, 1, 12)
+    assert tokens.abs().max() <= 1.0
+    tokens.square().sum().backward()
+    assert all(p.grad is not None for p in encoder.parameters())
+    # Cameras have their own weights: the in-hand camera's frames do not move the fixed camera's tokens.
+    other = {**images, "in_hand": torch.randint(0, 255, (2, 3, 3, 32, 32), dtype=torch.uint8)}
+    torch.testing.assert_close(encoder(other)[:, 0], tokens[:, 0])
+    with pytest.raises(ValueError, match="at least two"):
+        conv_trunk((8,))
+    with pytest.raises(ValueError, match="out_dim=5"):
+        ConvNetEncoder(["fixed"], channels=(8, 8), out_dim=5)

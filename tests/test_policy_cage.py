@@ -137,3 +137,29 @@ def test_folder_with_another_normalization_is_refused(tmp_path: Path) -> None:
     path.write_text(json.dumps({k: v for k, v in normalizer.items() if k != "xyz_scale"}))
     with pytest.raises(ValueError, match=r"normalizer.json: no field 'xyz_scale'"):
         DiffusionPolicy.from_pretrained(tmp_path / "policy")
+
+
+def test_weight_decay_goes_to_weight_matrices_by_module_type_not_by_name() -> None:
+    from types import SimpleNamespace
+
+    policy = tiny_cage(train_backbone=True)
+    policy._trainer = SimpleNamespace(estimated_stepping_batches=10)  # all configure_optimizers reads of it
+    optimizer = policy.configure_optimizers()["optimizer"]
+    decay = {id(p): group["weight_decay"] > 0 for group in optimizer.param_groups for p in group["params"]}
+    params = dict(policy.named_parameters())
+    patch = "encoder.backbone.base_model.model.embeddings.patch_embeddings.projection"
+    # "embedding" in the name, but Linear / Conv2d weights: decayed (the old substring rule exempted them).
+    for name in ("noise_predictor.step_embedding.linear_in.weight", f"{patch}.weight"):
+        assert decay[id(params[name])], name
+    for name in (
+        f"{patch}.bias",
+        "encoder.backbone.base_model.model.embeddings.position_embeddings",
+        "encoder.backbone.base_model.model.embeddings.cls_token",
+        "perceiver.latents",
+        "obs_time_embedding",
+        "camera_embedding",
+    ):
+        assert not decay[id(params[name])], name
+    norms = [n for n, m in policy.named_modules() if isinstance(m, (torch.nn.LayerNorm, torch.nn.GroupNorm))]
+    assert norms and not any(decay[id(params[f"{n}.weight"])] for n in norms if f"{n}.weight" in params)
+    assert len(decay) == sum(p.requires_grad for p in policy.parameters())  # every trainable one, once

@@ -53,3 +53,26 @@ def test_exact_noise_prediction_has_zero_loss_and_samples_the_demonstration(
         torch.testing.assert_close(sampled, batch[K.ACTION], atol=1e-5, rtol=0)
         errors = policy.action_errors(sampled, batch)
         assert float(errors["xyz_error_m"]) < 1e-5 and float(errors["width_error_m"]) < 1e-5
+
+
+def test_the_sampling_scheduler_is_built_once_and_leaves_training_untouched(monkeypatch) -> None:
+    from diffusers import DDIMScheduler
+
+    from tests.test_policy_cage import batch_for
+
+    policy = tiny_cage().eval()
+    batch = batch_for(policy)
+    training_timesteps = policy.noise_scheduler.timesteps.clone()
+
+    def built_again(*args, **kwargs):
+        raise AssertionError("sample_actions built a scheduler")
+
+    monkeypatch.setattr(DDIMScheduler, "from_config", built_again)
+    torch.manual_seed(0)
+    first = policy.sample_actions(batch)
+    torch.manual_seed(0)
+    torch.testing.assert_close(policy.sample_actions(batch), first)  # the same noise, the same chunk
+    assert len(policy.sampling_scheduler.timesteps) == policy.num_inference_steps
+    policy.sample_actions(batch, num_inference_steps=2)
+    assert len(policy.sampling_scheduler.timesteps) == 2
+    torch.testing.assert_close(policy.noise_scheduler.timesteps, training_timesteps)

@@ -25,15 +25,13 @@ from cage.data.manifest import (
     box_in_camera_frame,
     check_action_frame,
     check_cameras,
+    demonstration_box,
     resolve_shards,
     verify_shards,
 )
 from cage.data.spec import DataSpec
 from cage.data.stream import EpochDataLoader, WindowStream
 from cage.data.windows import moving_frames
-
-# Margin around the xyz range seen in the data when the workspace box is taken from the manifest.
-WORKSPACE_MARGIN = 0.05
 
 
 def split_episodes(
@@ -245,8 +243,7 @@ class DemoDataModule(L.LightningDataModule):
         if self.workspace_low is not None:
             low, high = list(self.workspace_low), list(self.workspace_high)
         else:
-            low = np.minimum(stats["proprio"]["min"][:3], stats["action"]["min"][:3]) - WORKSPACE_MARGIN
-            high = np.maximum(stats["proprio"]["max"][:3], stats["action"]["max"][:3]) + WORKSPACE_MARGIN
+            low, high = demonstration_box(shard_set.manifest)
             if action_frame is not None:
                 low, high = box_in_camera_frame(shard_set, action_frame, low, high)
             low, high = low.tolist(), high.tolist()

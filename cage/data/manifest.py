@@ -150,6 +150,8 @@ def resolve_shards(shards: str | os.PathLike) -> ShardSet:
             if not files:
                 raise ShardError(f"{text}: no shard file matches")
         else:
+            if not path.exists():
+                raise ShardError(f"{text} does not exist (data.shards: a shard folder, a glob or a pattern)")
             files = [path]
         folders = sorted({str(f.parent) for f in files})
         if len(folders) != 1:
@@ -197,6 +199,19 @@ def manifest_camera_to_base(manifest: dict[str, Any], camera: str) -> np.ndarray
     """The (4, 4) camera-to-base extrinsics every episode shares, or None (none recorded, or they differ)."""
     matrix = manifest["cameras"].get(camera, {}).get("camera_to_base")  # absent in sets from before it
     return None if matrix is None else np.asarray(matrix, dtype=np.float64)
+
+
+WORKSPACE_MARGIN = 0.05  # m around the demonstrations' poses: the default normalization box
+
+
+def demonstration_box(
+    manifest: dict[str, Any], margin: float = WORKSPACE_MARGIN
+) -> tuple[np.ndarray, np.ndarray]:
+    """The robot-frame box (low, high) around every recorded TCP pose and command, widened by ``margin``."""
+    stats = manifest["stats"]
+    low = np.minimum(stats["proprio"]["min"][:3], stats["action"]["min"][:3]) - margin
+    high = np.maximum(stats["proprio"]["max"][:3], stats["action"]["max"][:3]) + margin
+    return np.asarray(low, dtype=np.float64), np.asarray(high, dtype=np.float64)
 
 
 def box_in_camera_frame(

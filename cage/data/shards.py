@@ -19,7 +19,6 @@ re-exported here.
 
 from __future__ import annotations
 
-import collections
 import io
 import json
 import os
@@ -53,7 +52,6 @@ from cage.data.manifest import (
 from cage.utils import progress_bar
 
 __all__ = [
-    "DECODE_COUNTER",
     "SHARD_NAME",
     "ShardError",
     "ShardSet",
@@ -67,10 +65,6 @@ __all__ = [
 ]
 
 SHARD_NAME = "shard-{:06d}.tar"
-
-# Episodes and frames decoded in this process (one count per decoded record). Tests read it to check
-# that a pass decodes each episode once; with DataLoader workers each worker process has its own.
-DECODE_COUNTER: collections.Counter[str] = collections.Counter()
 
 
 # ----------------------------------------------------------------------------------------------- writing
@@ -244,6 +238,12 @@ def _encode_episode(episode: Episode, quality: int) -> dict[str, bytes]:
     return files
 
 
+def jpeg_round_trip(frame: np.ndarray, quality: int) -> np.ndarray:
+    """An RGB frame (H, W, 3) uint8 as a training sample holds it: JPEG-encoded at ``quality``, decoded."""
+    encoded = _image_bytes(Image.fromarray(frame), "JPEG", quality=quality)
+    return np.asarray(Image.open(io.BytesIO(encoded)).convert("RGB"))
+
+
 def _image_bytes(image: Image.Image, fmt: str, **options: Any) -> bytes:
     buffer = io.BytesIO()
     image.save(buffer, fmt, **options)
@@ -368,8 +368,6 @@ def decode_record(
         episode.validate()
     except ValueError as exc:
         raise ShardError(f"{where}: {exc}") from exc
-    DECODE_COUNTER["episodes"] += 1
-    DECODE_COUNTER["frames"] += episode.num_frames * len(cameras)
     return episode
 
 

@@ -18,6 +18,7 @@ import torch
 
 from cage import constants as K
 from cage.data.actions import DEFAULT_WORKSPACE_HIGH, DEFAULT_WORKSPACE_LOW
+from cage.data.manifest import demonstration_box
 
 
 class Policy(Protocol):
@@ -61,14 +62,23 @@ class PostProcess:
 
     @classmethod
     def for_policy(cls, policy: Policy) -> PostProcess:
-        """The box the policy's actions were normalized in (the official code clips to exactly that)."""
+        """The box the policy's actions were normalized in (the official code clips to exactly that).
+
+        For a policy whose actions are in a camera's frame, the robot-frame box around its training
+        data's poses instead; without a manifest, the default box.
+        """
         codec = getattr(policy, "action_codec", None)
         if codec is None:
             return cls()
+        if getattr(getattr(policy, "data_spec", None), "action_frame", None) is not None:
+            # That box is in a camera's frame (RISE-lite), commands are in the robot's: clip to the
+            # robot-frame box around the training data's poses (the data module's default box).
+            manifest = getattr(policy, "data_manifest", None)
+            if not manifest or "stats" not in manifest:
+                return cls()
+            return cls(*(_micrometres(corner) for corner in demonstration_box(manifest)))
         bounds = codec.bounds()
-        # Rounded to a micrometre: the codec stores float32, and 0.30000001 reads badly in results.
-        low, high = (tuple(round(v, 6) for v in bounds[key]) for key in ("workspace_low", "workspace_high"))
-        return cls(low, high)
+        return cls(_micrometres(bounds["workspace_low"]), _micrometres(bounds["workspace_high"]))
 
     def __call__(self, action: np.ndarray) -> np.ndarray:
         """(10,) pose -> (10,) pose that is safe to send."""
@@ -78,6 +88,11 @@ class PostProcess:
         if action[9] <= self.close_below:
             action[9] = 0.0
         return action
+
+
+def _micrometres(corner) -> tuple[float, float, float]:
+    # The codec stores float32, and 0.30000001 reads badly in results.
+    return tuple(round(float(v), 6) for v in corner)
 
 
 class ObservationHistory:

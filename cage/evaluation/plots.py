@@ -1,4 +1,4 @@
-"""Figures of an evaluation: stage-wise success per level, and the map of evaluation positions.
+"""Figures of an evaluation: stage-wise success per level, the map of evaluation positions, learning curves.
 
 Built on matplotlib's object-oriented API with the Agg canvas, so nothing touches pyplot's global
 state or needs a display. Each function returns PNG bytes (the caller writes them atomically).
@@ -106,6 +106,26 @@ def plot_positions(document: Mapping[str, Any]) -> bytes:
     figure.suptitle(title, fontsize=10)
     handles, labels = axes[0].get_legend_handles_labels()
     figure.legend(handles, labels, loc="outside lower center", ncols=len(objects), fontsize=8, frameon=False)
+    return _png(figure)
+
+
+def plot_curve(document: Mapping[str, Any]) -> bytes:
+    """A learning curve (``curve.json``): success of each stage against training steps."""
+    points = document["points"]
+    steps = [p["global_step"] for p in points]
+    figure = Figure(figsize=(6.4, 3.8), layout="constrained")
+    FigureCanvasAgg(figure)
+    ax = figure.subplots()
+    for s, stage in enumerate(document["stages"]):
+        rates = [p["success_rate"][stage] for p in points]
+        ax.plot(steps, rates, marker="o", color=STAGE_COLORS[s % len(STAGE_COLORS)], label=stage)
+    ax.set_ylim(-0.04, 1.04)
+    ax.set_xlim(left=0)
+    ax.set_xlabel("training step")
+    ax.set_ylabel(f"success at {document['level']}")
+    ax.set_title(f"{document['task']}: {document['trials']} trials per checkpoint")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper left")
     return _png(figure)
 
 

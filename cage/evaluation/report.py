@@ -28,6 +28,7 @@ import numpy as np
 from cage.evaluation.artifacts import level_video, write_report
 from cage.evaluation.control import Policy, PostProcess
 from cage.evaluation.positions import TaskLayout, check_positions, load_positions, positions_document
+from cage.evaluation.recorded import RecordedFrames, recorded_image_size
 from cage.evaluation.records import TrialRecord, jsonable
 from cage.evaluation.rollout import Env, RolloutConfig, rollout_batch
 from cage.utils import progress_bar
@@ -77,8 +78,8 @@ def evaluate(
         device: torch device of the policy.
         level_names: run only this level or these levels of the file (default: all, in file order).
         max_steps: cut episodes after this many control steps (default: the task's ``max_steps``).
-        image_size: side of the rendered images (default: the policy's ``resize_size``, the size its
-            preprocessing resizes to anyway).
+        image_size: side of the rendered images (default: the frame size of the policy's training data,
+            from the manifest in its folder; else its ``resize_size``).
         batch_size: trials run in lockstep, with one batched policy call per prediction step
             (default: all trials of a level; 1 runs them one by one).
         positions: a positions file whose first ``trials`` layouts replace the seeded evaluation
@@ -111,11 +112,15 @@ def evaluate(
     from cage.policies import DiffusionPolicy
 
     policy = DiffusionPolicy.from_pretrained(policy_folder, map_location=device)
-    size = image_size or policy.resize_size
+    # Frames as training saw them: rendered at the recorded size, through the shards' JPEG codec.
+    manifest = policy.data_manifest or {}
+    size = image_size or recorded_image_size(manifest, policy.cameras) or policy.resize_size
+    quality = manifest.get("jpeg_quality")
     out = Path(out) if out is not None else Path("outputs") / "evaluation" / Path(policy_folder).name / task
 
     def make_env(level: Any) -> Env:
-        return sim.TabletopEnv(task=task, level=level, image_size=size, seed=seed)
+        env = sim.TabletopEnv(task=task, level=level, image_size=size, seed=seed)
+        return env if quality is None else RecordedFrames(env, quality)
 
     return run_evaluation(
         policy,
@@ -132,6 +137,7 @@ def evaluate(
         settings={
             "levels_file": str(levels),
             "image_size": size,
+            "jpeg_quality": quality,
             "device": device,
             "out": str(out),
             "positions_file": None if positions is None else str(positions),

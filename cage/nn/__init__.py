@@ -5,11 +5,12 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 from cage.nn.attention import TransformerBlock
+from cage.nn.convnet import ConvNetEncoder, conv_trunk
 from cage.nn.detr import ReadoutTransformer
 from cage.nn.embeddings import DiffusionStepEmbedding, sinusoidal_position_encoding_3d, timestep_embedding
 from cage.nn.perceiver import CausalObservationPerceiver, TokenAverage
 from cage.nn.points import PointCloudEncoder, PointTokens, backproject_depth
-from cage.nn.resnet import ResNetEncoder, SpatialSoftmax, resnet_trunk
+from cage.nn.resnet import KeypointEncoder, ResNetEncoder, SpatialSoftmax, resnet_trunk
 from cage.nn.unet1d import AttnUnet1D, ConditionalUnet1D
 
 if TYPE_CHECKING:
@@ -19,8 +20,10 @@ __all__ = [
     "AttnUnet1D",
     "CausalObservationPerceiver",
     "ConditionalUnet1D",
+    "ConvNetEncoder",
     "DINOv2Encoder",
     "DiffusionStepEmbedding",
+    "KeypointEncoder",
     "PointCloudEncoder",
     "PointTokens",
     "ReadoutTransformer",
@@ -29,6 +32,7 @@ __all__ = [
     "TokenAverage",
     "TransformerBlock",
     "backproject_depth",
+    "conv_trunk",
     "resnet_trunk",
     "sinusoidal_position_encoding_3d",
     "timestep_embedding",

@@ -11,7 +11,7 @@ not depend on the norm.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Literal
 
 import torch
@@ -76,16 +76,16 @@ class SpatialSoftmax(nn.Module):
         return rearrange(expected, "n k xy -> n (k xy)").to(features.dtype)
 
 
-class ResNetEncoder(nn.Module):
-    """One ResNet (GroupNorm, random init) + SpatialSoftmax per camera, one feature vector per frame.
+class KeypointEncoder(nn.Module):
+    """One convolutional trunk + SpatialSoftmax per camera, one feature vector per frame.
 
     Args:
         cameras: Camera names, in the order of the output's camera axis.
-        resnet: "resnet18", "resnet34" or "resnet50" (CAGE's DP baseline: ResNet-50).
-        out_dim: Feature width D per frame, 2 x the keypoints (512: 256 keypoints, as DP in CAGE).
+        make_trunk: builds one camera's trunk, (N, 3, H, W) -> (N, C, h, w), with ``out_channels`` = C.
+        out_dim: Feature width D per frame, 2 x the keypoints.
     """
 
-    def __init__(self, cameras: Sequence[str], resnet: ResNetName = "resnet50", out_dim: int = 512):
+    def __init__(self, cameras: Sequence[str], make_trunk: Callable[[], nn.Module], out_dim: int):
         super().__init__()
         cameras = tuple(cameras)
         if not cameras or len(set(cameras)) != len(cameras):
@@ -94,7 +94,7 @@ class ResNetEncoder(nn.Module):
             raise ValueError(f"out_dim must be even (2 coordinates per keypoint), got {out_dim=}")
         self.cameras = cameras
         self.out_dim = out_dim
-        self.trunks = nn.ModuleDict({camera: resnet_trunk(resnet) for camera in cameras})
+        self.trunks = nn.ModuleDict({camera: make_trunk() for camera in cameras})
         channels = self.trunks[cameras[0]].out_channels
         self.poolers = nn.ModuleDict({camera: SpatialSoftmax(channels, out_dim // 2) for camera in cameras})
         mean = torch.tensor(IMAGENET_MEAN, dtype=torch.float32)
@@ -126,3 +126,18 @@ class ResNetEncoder(nn.Module):
             features = self.poolers[camera](self.trunks[camera](pixels))  # ((b t), d)
             tokens.append(rearrange(features, "(b t) d -> b t 1 d", b=first[0]))
         return torch.stack(tokens, dim=1)  # (b, n, t, 1, d)
+
+
+class ResNetEncoder(KeypointEncoder):
+    """One ResNet (GroupNorm, random init) + SpatialSoftmax per camera, one feature vector per frame.
+
+    Args:
+        cameras: Camera names, in the order of the output's camera axis.
+        resnet: "resnet18", "resnet34" or "resnet50" (CAGE's DP baseline: ResNet-50).
+        out_dim: Feature width D per frame, 2 x the keypoints (512: 256 keypoints, as DP in CAGE).
+    """
+
+    def __init__(self, cameras: Sequence[str], resnet: ResNetName = "resnet50", out_dim: int = 512):
+        if resnet not in _RESNETS:  # before any trunk is built
+            raise ValueError(f"unknown ResNet {resnet!r}; expected one of {sorted(_RESNETS)}")
+        super().__init__(cameras, lambda: resnet_trunk(resnet), out_dim)

@@ -96,6 +96,8 @@ class DiffusionPolicy(pl.LightningModule):
             beta_schedule=beta_schedule,
             prediction_type="epsilon",
         )
+        # Sampling's own copy: set_timesteps changes a scheduler's state, training's must stay as is.
+        self.sampling_scheduler = DDIMScheduler.from_config(self.noise_scheduler.config)
         self.action_codec = ActionCodec(action_representation)
         self.data_manifest: dict[str, Any] | None = None
 
@@ -166,8 +168,10 @@ class DiffusionPolicy(pl.LightningModule):
         """DDIM sampling of normalized actions (B, T_a, 10) given an observation batch."""
         cond = self.encode_observations(batch)
         batch_size = cond.shape[0]
-        scheduler = DDIMScheduler.from_config(self.noise_scheduler.config)
-        scheduler.set_timesteps(num_inference_steps or self.num_inference_steps)
+        scheduler = self.sampling_scheduler
+        steps = num_inference_steps or self.num_inference_steps
+        if scheduler.num_inference_steps != steps:
+            scheduler.set_timesteps(steps)
         # The sample stays float32 under bf16 autocast: DDIM updates are small differences.
         actions = torch.randn(batch_size, self.action_horizon, K.ACTION_DIM, device=cond.device)
         for t in scheduler.timesteps:
@@ -220,19 +224,32 @@ class DiffusionPolicy(pl.LightningModule):
     # ----------------------------------------------------------------------------------------------
 
     def setup(self, stage: str) -> None:
-        datamodule = getattr(self.trainer, "datamodule", None) if self._trainer is not None else None
+        """Reconcile the normalization bounds of the policy and the data module, in every stage.
+
+        A fit takes the data's bounds; from then on they travel with the checkpoint. The other stages
+        (validate, test, predict, also of a policy loaded from a folder) keep the policy's and encode the
+        data with them. A checkpoint restored after `setup` (``ckpt_path``, a resumed fit too) brings its
+        own bounds to both, before any batch is made (`on_load_checkpoint`).
+        """
+        datamodule = self._datamodule()
         codec = getattr(datamodule, "action_codec", None)
-        if stage == "fit" and codec is not None:
-            # The bounds come from the data; from here on they travel with the checkpoint.
-            if codec.representation != self.action_codec.representation:
-                raise ValueError(
-                    f"data module encodes {codec.representation!r} actions, policy expects "
-                    f"{self.action_codec.representation!r}"
-                )
+        if codec is None:
+            return
+        if codec.representation != self.action_codec.representation:
+            raise ValueError(
+                f"data module encodes {codec.representation!r} actions, policy expects "
+                f"{self.action_codec.representation!r}"
+            )
+        if stage == "fit":  # a resumed fit's checkpoint overrides these when it is restored
             self.action_codec.set_bounds(
                 codec.workspace_low.tolist(), codec.workspace_high.tolist(), float(codec.width_max)
             )
             self.data_manifest = getattr(datamodule, "manifest", None)
+        else:
+            _copy_bounds(self.action_codec, codec)
+
+    def _datamodule(self) -> Any:
+        return getattr(self.trainer, "datamodule", None) if self._trainer is not None else None
 
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> torch.Tensor:
         loss = self.compute_loss(batch)
@@ -278,17 +295,11 @@ class DiffusionPolicy(pl.LightningModule):
     def configure_optimizers(self) -> dict[str, Any]:
         encoder_ids = {id(p) for p in self.encoder_parameters()}
         groups: dict[tuple[bool, bool], list[nn.Parameter]] = {}
-        for module_name, module in self.named_modules():
+        for module in self.modules():
             for name, param in module.named_parameters(recurse=False):
                 if not param.requires_grad:
                     continue
-                no_decay = (
-                    param.ndim < 2
-                    or isinstance(module, (nn.Embedding, nn.LayerNorm, nn.GroupNorm))
-                    or "embedding" in f"{module_name}.{name}"
-                    or name == "latents"
-                )
-                groups.setdefault((id(param) in encoder_ids, no_decay), []).append(param)
+                groups.setdefault((id(param) in encoder_ids, not decays(module, name)), []).append(param)
         param_groups = [
             {
                 "params": params,
@@ -323,6 +334,17 @@ class DiffusionPolicy(pl.LightningModule):
                     checkpoint[key].setdefault(name, own[name])
         if self.data_manifest is None:
             self.data_manifest = checkpoint.get(CHECKPOINT_MANIFEST_KEY)
+        # The checkpoint's bounds win over the data module's (restored after `setup`, before any batch).
+        codec = getattr(self._datamodule(), "action_codec", None)
+        state = checkpoint.get("state_dict", {})
+        if codec is not None and "action_codec.workspace_low" in state:
+            restored = ActionCodec(
+                self.action_codec.representation,
+                state["action_codec.workspace_low"].tolist(),
+                state["action_codec.workspace_high"].tolist(),
+                float(state["action_codec.width_max"]),
+            )
+            _copy_bounds(restored, codec)
 
     # ----------------------------------------------------------------------------------------------
     # Export
@@ -393,6 +415,23 @@ class DiffusionPolicy(pl.LightningModule):
             policy.eval()
             policy.prepare_for_inference()
         return policy
+
+
+def _copy_bounds(source: ActionCodec, target: ActionCodec) -> None:
+    target.set_bounds(source.workspace_low.tolist(), source.workspace_high.tolist(), float(source.width_max))
+
+
+# Modules whose weight matrices get weight decay (minGPT's rule, as the official CAGE code's optim groups):
+# everything else, biases, norms, embeddings and parameters held directly (positional embeddings, latents,
+# tokens), gets none. By type, never by name: a Linear of the diffusion-step MLP is a weight like any other.
+DECAYED_MODULES = (nn.Linear, nn.Conv1d, nn.Conv2d, nn.Conv3d, nn.ConvTranspose1d, nn.ConvTranspose2d)
+
+
+def decays(module: nn.Module, name: str) -> bool:
+    """Whether parameter ``name`` held directly by ``module`` gets weight decay."""
+    if isinstance(module, nn.MultiheadAttention):
+        return name in ("in_proj_weight", "q_proj_weight", "k_proj_weight", "v_proj_weight")
+    return isinstance(module, DECAYED_MODULES) and name == "weight"
 
 
 def policy_class(

@@ -7,8 +7,9 @@ Defaults are the paper's configuration (Appendix, "Implementation Details"; offi
 Each box of the paper's figure has one argument that picks its contents, so that the ablations of the
 paper's ablation table are configs (`experiments/ablations/`), not copies of this file:
 
-- ``encoder``: "dinov2" (frozen DINOv2 + LoRA, 256 tokens per frame) or "resnet" (a ResNet with GroupNorm
-  and spatial softmax, trained from scratch: one token per frame, as Diffusion Policy's encoder);
+- ``encoder``: "dinov2" (frozen DINOv2 + LoRA, 256 tokens per frame), "resnet" (a ResNet with GroupNorm
+  and spatial softmax, trained from scratch: one token per frame, as Diffusion Policy's encoder) or "cnn"
+  (a small keypoint CNN with spatial softmax, trained from scratch: the encoder of the CPU preset);
 - ``compressor``: "causal_perceiver" (N_cam x T_o x L tokens -> T_o latents) or "average" (each frame's
   mean token: N_cam x T_o tokens);
 - ``denoiser``: "attn_unet" (FiLM for the step, cross-attention to the tokens) or "film_unet" (Diffusion
@@ -33,6 +34,7 @@ from cage.nn import (
     AttnUnet1D,
     CausalObservationPerceiver,
     ConditionalUnet1D,
+    ConvNetEncoder,
     DINOv2Encoder,
     ResNetEncoder,
     TokenAverage,
@@ -42,7 +44,7 @@ from cage.nn.resnet import ResNetName
 from cage.policies.base import DiffusionPolicy
 
 # The contents of each box of the figure.
-Encoder = Literal["dinov2", "resnet"]
+Encoder = Literal["dinov2", "resnet", "cnn"]
 Compressor = Literal["causal_perceiver", "average"]
 Denoiser = Literal["attn_unet", "film_unet"]
 
@@ -57,7 +59,8 @@ class CAGE(DiffusionPolicy):
         action_representation: "relative" (paper) or "absolute".
         image_size: encoder input side (224: 256 patch tokens with patch 14).
         resize_size: frames are resized to this before the crop (256).
-        encoder: image encoder box: "dinov2" (paper) or "resnet" (ablation "- DINOv2").
+        encoder: image encoder box: "dinov2" (paper), "resnet" (ablation "- DINOv2") or "cnn" (a small
+            keypoint CNN, `ConvNetEncoder`: the CPU stand-in for a pretrained DINOv2).
         compressor: token compression box: "causal_perceiver" (paper) or "average" (ablation
             "- Causal Obs. Perceiver").
         denoiser: noise predictor box: "attn_unet" (paper) or "film_unet" (ablation "- Attn-UNet").
@@ -70,6 +73,7 @@ class CAGE(DiffusionPolicy):
         lora_dropout: LoRA dropout.
         train_backbone: train DINOv2's shared base too (the paper freezes it; for random-init bases).
         resnet: ResNet of the "resnet" encoder ("resnet18" / "resnet34" / "resnet50"; DP in CAGE: 50).
+        cnn_channels: layer widths of the "cnn" encoder.
         perceiver_layers: causal self-attention blocks after the cross-attention block.
         perceiver_heads: attention heads in the perceiver.
         perceiver_dropout: dropout in the perceiver's blocks.
@@ -103,6 +107,7 @@ class CAGE(DiffusionPolicy):
         lora_dropout: float = 0.1,
         train_backbone: bool = False,
         resnet: ResNetName = "resnet50",
+        cnn_channels: Sequence[int] = (32, 64, 64, 64),
         perceiver_layers: int = 4,
         perceiver_heads: int = 8,
         perceiver_dropout: float = 0.1,
@@ -134,7 +139,7 @@ class CAGE(DiffusionPolicy):
         self.uses_dinov2 = encoder == "dinov2"
         self.proprio_prefix = proprio_prefix
         # 1. Image encoder: one frozen DINOv2 shared by the cameras with one LoRA adapter per camera
-        #    (B, N, T_o, 256, D); or one ResNet per camera, trained from scratch (B, N, T_o, 1, D).
+        #    (B, N, T_o, 256, D); or one ResNet or small CNN per camera, from scratch (B, N, T_o, 1, D).
         if self.uses_dinov2:
             self.encoder = DINOv2Encoder(
                 cameras=self.cameras,
@@ -146,8 +151,10 @@ class CAGE(DiffusionPolicy):
                 lora_dropout=lora_dropout,
                 train_backbone=train_backbone,
             )
-        else:
+        elif encoder == "resnet":
             self.encoder = ResNetEncoder(self.cameras, resnet=resnet, out_dim=token_dim)
+        else:
+            self.encoder = ConvNetEncoder(self.cameras, channels=cnn_channels, out_dim=token_dim)
         # Learnable, initialised as in the official code: sinusoidal over time, zeros per camera.
         self.obs_time_embedding = nn.Parameter(
             timestep_embedding(torch.arange(obs_horizon), token_dim)[None, None, :, None, :]

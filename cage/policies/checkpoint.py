@@ -18,7 +18,7 @@ from typing import Any, Literal
 import torch
 
 from cage import tracking
-from cage.callbacks import CONFIG_FILENAME
+from cage.constants import CONFIG_FILENAME
 from cage.data.manifest import resolve_shards
 from cage.policies.base import CHECKPOINT_MANIFEST_KEY, DiffusionPolicy, policy_class
 

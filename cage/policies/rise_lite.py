@@ -156,7 +156,7 @@ class RISELite(DiffusionPolicy):
 
     def setup(self, stage: str) -> None:
         super().setup(stage)
-        datamodule = getattr(self.trainer, "datamodule", None) if self._trainer is not None else None
+        datamodule = self._datamodule()
         if getattr(datamodule, "geometric_augmentation", False) and self.cameras[0] in getattr(
             datamodule, "geometric_cameras", ()
         ):

@@ -164,8 +164,8 @@ def _run_member(
     out: Path, data_root: Path,
 ) -> str:  # fmt: skip
     from cage.callbacks import ExportPolicy
-    from cage.cli import CageCLI
     from cage.evaluation import evaluate
+    from cage.training import CageCLI
 
     exp = member.experiment
     shards = ensure_data(exp.task, preset, data_root)

@@ -5,9 +5,9 @@
 
 base:
   background: {texture: green_felt}            # the original green background
-  camera:                                       # in front of the robot, facing it (D435: 42 deg vertical)
-    position: [1.0, 0.0, 0.60]
-    lookat: [0.42, 0.0, 0.05]
+  camera:                                       # in front of the robot, facing it (D435: 42 deg vertical);
+    position: [1.0, 0.015, 0.80]                #   its centre crop holds every object start and drop point
+    lookat: [0.52, 0.015, 0.0]
     fovy: 42.0
   lighting: {direction: [-0.3, 0.2, -1.0], diffuse: 0.65, ambient: 0.35}
   objects:
@@ -31,8 +31,8 @@ levels:
 
   L1_cam:                                       # upper left, 16 cm away; D415: 40 deg vertical
     camera:
-      position: [0.96, -0.15, 0.65]
-      lookat: [0.42, -0.03, 0.05]
+      position: [0.96, -0.135, 0.85]
+      lookat: [0.52, -0.015, 0.0]
       fovy: 40.0
 
   L2:
@@ -42,6 +42,6 @@ levels:
       bowl: {size: 0.14, rgba: [0.95, 0.55, 0.10, 1.0]}
       pad: {rgba: [0.55, 0.75, 0.35, 1.0]}
     camera:                                     # lower right, 17 cm away, wider view
-      position: [0.98, 0.15, 0.52]
-      lookat: [0.43, 0.02, 0.05]
+      position: [0.98, 0.165, 0.72]
+      lookat: [0.53, 0.035, 0.0]
       fovy: 46.0

@@ -1,0 +1,41 @@
+# make demo's CAGE: the CPU preset with a small keypoint CNN in the encoder box. Compose after presets/cpu.yaml:
+#   --config experiments/transport.yaml --config experiments/presets/cpu.yaml --config experiments/presets/cpu_cnn.yaml
+# No pretrained DINOv2 can be had on a CPU-only machine, and a ViT trained from scratch in an hour does not
+# learn to find the block (README, "What limits the CPU preset"); spatial-softmax keypoints over a 21 x 21
+# map do. The boxes after the encoder are CAGE's: the causal perceiver (T_o latents) and the Attn-UNet.
+trainer:
+  max_epochs: 15
+  # The budget: 45 minutes. 15 epochs are ~7,400 steps, 40 minutes at the 3 steps/s measured on an idle
+  # machine; the measured make demo ran at 2 steps/s and this guard stopped it after 5,541 steps.
+  max_time: "00:00:45:00"
+  check_val_every_n_epoch: 5
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        monitor: val/loss
+        mode: min
+        filename: best
+        save_last: true
+    # Every third epoch's weights are kept, for `cage curve` (closed-loop success against training steps).
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        filename: "step{step:06d}"
+        auto_insert_metric_name: false
+        every_n_epochs: 3
+        save_top_k: -1
+        # At the end of the training epoch: Lightning otherwise saves only after a validation, and
+        # validation runs every fifth epoch (an every-third-epoch checkpoint would fall on epoch 15 alone).
+        save_on_train_epoch_end: true
+    - class_path: cage.callbacks.DiffusionEMA
+      init_args:
+        power: 0.75
+        max_decay: 0.9999
+model:
+  init_args:
+    encoder: cnn
+    cnn_channels: [32, 32, 32, 32]
+    token_dim: 128
+    obs_horizon: 2
+    # Without the prefix the UNet cannot continue the motion it sees instead of reading the images.
+    proprio_prefix: false
+    unet_down_dims: [64, 128]

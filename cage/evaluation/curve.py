@@ -85,13 +85,15 @@ def learning_curve(
     checkpoints = kept_checkpoints(run)
     out = Path(out) if out is not None else Path(run) / "curve"
     points, reference = [], None
-    folders = [(export_checkpoint(ckpt), str(ckpt)) for ckpt in checkpoints]
+    folders = []  # (policy folder, where it came from, its training.json)
+    for ckpt in checkpoints:
+        folder = export_checkpoint(ckpt)
+        folders.append((folder, str(ckpt), tracking.read_training_state(folder)))
     final = Path(run) / FINAL_POLICY
-    last_kept = max(tracking.read_training_state(folder)["global_step"] for folder, _ in folders)
+    last_kept = max(state["global_step"] for _, _, state in folders)
     if (state := tracking.read_training_state(final)) is not None and state["global_step"] > last_kept:
-        folders.append((final, str(final)))  # a run cut short (max_time) ends after its last kept epoch
-    for folder, source in folders:
-        state = tracking.read_training_state(folder)
+        folders.append((final, str(final), state))  # a run cut by max_time ends after its last kept epoch
+    for folder, source, state in folders:
         step = state["global_step"]
         results = evaluate(
             folder, task, levels=levels, level_names=[level], trials=trials,

@@ -241,9 +241,7 @@ class DiffusionPolicy(pl.LightningModule):
                 f"{self.action_codec.representation!r}"
             )
         if stage == "fit":  # a resumed fit's checkpoint overrides these when it is restored
-            self.action_codec.set_bounds(
-                codec.workspace_low.tolist(), codec.workspace_high.tolist(), float(codec.width_max)
-            )
+            _copy_bounds(codec, self.action_codec)
             self.data_manifest = getattr(datamodule, "manifest", None)
         else:
             _copy_bounds(self.action_codec, codec)
@@ -338,13 +336,11 @@ class DiffusionPolicy(pl.LightningModule):
         codec = getattr(self._datamodule(), "action_codec", None)
         state = checkpoint.get("state_dict", {})
         if codec is not None and "action_codec.workspace_low" in state:
-            restored = ActionCodec(
-                self.action_codec.representation,
+            codec.set_bounds(
                 state["action_codec.workspace_low"].tolist(),
                 state["action_codec.workspace_high"].tolist(),
                 float(state["action_codec.width_max"]),
             )
-            _copy_bounds(restored, codec)
 
     # ----------------------------------------------------------------------------------------------
     # Export

@@ -27,8 +27,9 @@ class DiffusionEMA(WeightAveraging):
     follows the weights closely early on and slows down as training settles (DP's ``EMAModel``;
     Lightning's ``EMAWeightAveraging`` uses a fixed decay). The official CAGE code has no EMA.
 
-    Note: ``AveragedModel`` copies the whole module, frozen DINOv2 base included (memory cost of one
-    more copy of the backbone).
+    The update is one foreach ``lerp_`` per device and dtype group (a Python loop over ~300 tensors
+    cost 58 ms a step on 2 CPU cores, against 7 ms). Note: ``AveragedModel`` copies the whole module,
+    frozen DINOv2 base included (memory cost of one more copy of the backbone).
 
     Args:
         power: warm-up exponent (DP: 0.75).
@@ -50,7 +51,7 @@ class DiffusionEMA(WeightAveraging):
             raise ValueError(f"need 0 <= min_decay <= max_decay < 1, got {min_decay=} {max_decay=}")
         self.power, self.inv_gamma = power, inv_gamma
         self.min_decay, self.max_decay = min_decay, max_decay
-        super().__init__(device=device, use_buffers=True, avg_fn=self._ema)
+        super().__init__(device=device, use_buffers=True, multi_avg_fn=self._ema)
 
     def decay(self, step: int | torch.Tensor) -> torch.Tensor:
         """Decay applied at the update after ``step`` earlier averaged updates (DP's step counting)."""
@@ -58,9 +59,14 @@ class DiffusionEMA(WeightAveraging):
         value = 1.0 - (1.0 + step.clamp(min=0) / self.inv_gamma) ** -self.power
         return torch.where(step <= 0, torch.zeros_like(value), value).clamp(self.min_decay, self.max_decay)
 
-    def _ema(self, averaged: torch.Tensor, current: torch.Tensor, num_averaged: torch.Tensor) -> torch.Tensor:
-        decay = self.decay(num_averaged).to(averaged.dtype)
-        return averaged * decay + current * (1.0 - decay)
+    def _ema(
+        self, averaged: list[torch.Tensor], current: list[torch.Tensor], num_averaged: torch.Tensor
+    ) -> None:
+        """averaged <- decay * averaged + (1 - decay) * current, in place, for one dtype's tensors."""
+        if not averaged[0].is_floating_point():  # integer buffers (counters) follow the model
+            torch._foreach_copy_(averaged, current)
+            return
+        torch._foreach_lerp_(averaged, current, 1.0 - float(self.decay(num_averaged)))
 
 
 def run_directory(trainer: pl.Trainer) -> Path:

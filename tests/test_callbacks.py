@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from torch.optim.swa_utils import AveragedModel
 
 from cage.callbacks import DiffusionEMA
 
@@ -21,12 +22,29 @@ def test_decay_matches_diffusion_policy(n: int) -> None:
     assert float(DiffusionEMA().decay(n)) == pytest.approx(dp_decay(n), abs=1e-9)
 
 
-def test_average_moves_towards_the_weights() -> None:
-    ema = DiffusionEMA()
-    averaged, current = torch.zeros(3), torch.ones(3)
-    out = ema._ema(averaged, current, torch.tensor(3))
-    decay = dp_decay(3)
-    assert torch.allclose(out, torch.full((3,), 1 - decay))
+def test_average_follows_diffusion_policy_over_updates() -> None:
+    """Through AveragedModel as the callback uses it: every float tensor (parameters and buffers) moves
+    by DP's decay at each update; integer buffers (BatchNorm's counter) are copied."""
+    model = torch.nn.Sequential(torch.nn.Linear(2, 3), torch.nn.BatchNorm1d(3))
+    averaged = AveragedModel(model, use_buffers=True, multi_avg_fn=DiffusionEMA()._ema)
+    expected = [t.detach().clone() for t in (*model.parameters(), *model.buffers())]
+    for update in range(5):
+        with torch.no_grad():
+            for tensor in model.parameters():
+                tensor.add_(1.0)
+        model.train()(torch.randn(4, 2))  # moves the running stats and the integer counter
+        averaged.update_parameters(model)
+        decay = dp_decay(update)  # AveragedModel counts the copy at the first update as update 0
+        current = [t.detach() for t in (*model.parameters(), *model.buffers())]
+        expected = [
+            c.clone() if update == 0 or not c.is_floating_point() else decay * e + (1 - decay) * c
+            for e, c in zip(expected, current, strict=True)
+        ]
+    got = [t.detach() for t in (*averaged.module.parameters(), *averaged.module.buffers())]
+    assert model[1].num_batches_tracked.item() == 5
+    for g, e in zip(got, expected, strict=True):
+        assert g.dtype == e.dtype
+        assert torch.allclose(g, e, atol=1e-6), (g, e)
 
 
 def test_bad_decay_bounds() -> None:

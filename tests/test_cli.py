@@ -12,6 +12,7 @@ import torch
 from cage import constants as K
 from cage.cli import main
 from cage.policies import DiffusionPolicy
+from cage.tracking import read_training_state
 from tests.conftest import TINY, TRANSPORT, assert_same_bounds
 
 
@@ -62,6 +63,7 @@ def test_fit_exports_a_policy_that_reloads(synthetic_shards: Path, tmp_path: Pat
     folder = exported[0]
     for name in ("config.json", "model.safetensors", "normalizer.json", "manifest.json", "config.yaml"):
         assert (folder / name).is_file(), name
+    assert read_training_state(folder)["global_step"] == 3  # the fit took its steps
     assert list(folder.parent.glob("checkpoints/*.ckpt")), "Lightning checkpoints are written too"
 
     # Lightning checkpoints load without unpickling objects, and the CLI resumes and validates from them.
@@ -71,6 +73,8 @@ def test_fit_exports_a_policy_that_reloads(synthetic_shards: Path, tmp_path: Pat
     assert main(fit_args(synthetic_shards, "--trainer.max_epochs", "2", "--trainer.limit_train_batches", "3",
                   "--trainer.limit_val_batches", "1", "--trainer.default_root_dir", str(tmp_path / "resumed"),
                   "--ckpt_path", str(last))) == 0  # fmt: skip
+    (resumed,) = (tmp_path / "resumed").glob("*/*/policy")
+    assert read_training_state(resumed)["global_step"] == 6  # 3 restored + 3 more
     assert main(["validate", "--config", TRANSPORT, "--config", TINY, "--data.shards", str(synthetic_shards),
           "--trainer.limit_val_batches", "1", "--trainer.default_root_dir", str(tmp_path / "validate"),
           "--ckpt_path", str(last)]) == 0  # fmt: skip
@@ -142,7 +146,9 @@ def test_ddp_two_processes_on_cpu(synthetic_shards: Path, tmp_path: Path) -> Non
     ]  # fmt: skip
     result = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert result.returncode == 0, result.stderr[-4000:]
-    assert list(tmp_path.glob("*/*/policy/model.safetensors"))
+    (folder,) = tmp_path.glob("*/*/policy")
+    # 4 training episodes of 12 frames at batch 4 over 2 ranks: 6 steps an epoch
+    assert read_training_state(folder)["global_step"] == 12
 
 
 def test_no_import_circle_between_the_command_the_training_cli_and_the_studies() -> None:

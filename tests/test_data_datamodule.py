@@ -1,6 +1,7 @@
 """Windows, augmentation and DemoDataModule: ranks, workers, epochs, validation split, errors."""
 
 import collections
+import colorsys
 import json
 import random
 import shutil
@@ -204,6 +205,22 @@ def test_color_jitter_is_one_draw_shared_by_cameras_and_frames():
     assert all(torch.equal(x, reference) for camera in out.values() for x in camera)
     assert torch.equal(augment(images, seed=5)["in_hand"], out["in_hand"])  # seeded
     assert not torch.equal(augment(images, seed=6)["fixed"], out["fixed"])
+
+
+def test_hue_jitter_zero_keeps_every_pixels_hue():
+    """hue=0 (the CPU preset) drops the hue shift only: brightness, contrast and saturation still apply."""
+
+    def hue(image: torch.Tensor) -> float:  # HSV hue of a uniform image, in [0, 1)
+        return colorsys.rgb_to_hsv(*(image[:, 0, 0].float() / 255).tolist())[0]
+
+    images = {"fixed": torch.tensor([200, 90, 50], dtype=torch.uint8).view(1, 3, 1, 1).expand(2, 3, 28, 28)}
+    before = hue(images["fixed"][0])
+    for hue_range, shifted in ((0.0, False), (0.1, True)):
+        outs = [Augmenter(24, hue=hue_range, jitter_p=1.0)(images, seed=seed)["fixed"] for seed in range(8)]
+        assert any(not torch.equal(out, center_crop(images["fixed"], 24)) for out in outs)
+        # uint8 rounding moves the hue of a mid colour by < 0.005; a 0.1 hue draw moves it by up to 0.1
+        moved = [min(abs(hue(out[0]) - before), 1 - abs(hue(out[0]) - before)) for out in outs]
+        assert (max(moved) > 0.02) is shifted, (hue_range, moved)
 
 
 def test_geometric_augmentation_shared_across_frames_of_one_camera():

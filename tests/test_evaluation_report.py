@@ -13,10 +13,11 @@ from PIL import Image
 
 from cage.evaluation import media
 from cage.evaluation.artifacts import results_csv
+from cage.evaluation.closed_loop import run_evaluation, select_levels
 from cage.evaluation.plots import plot_results
 from cage.evaluation.positions import positions_document, to_json
 from cage.evaluation.records import TrialRecord
-from cage.evaluation.report import build_results, run_evaluation, select_levels
+from cage.evaluation.report import build_results
 from cage.evaluation.rollout import RolloutConfig
 from cage.policies import DiffusionPolicy
 from tests.test_evaluation_rollout import FakeEnv, FakeSpec, RecordingPolicy

@@ -143,7 +143,8 @@ def test_weight_decay_goes_to_weight_matrices_by_module_type_not_by_name() -> No
     from types import SimpleNamespace
 
     policy = tiny_cage(train_backbone=True)
-    policy._trainer = SimpleNamespace(estimated_stepping_batches=10)  # all configure_optimizers reads of it
+    # all configure_optimizers reads of the trainer
+    policy._trainer = SimpleNamespace(estimated_stepping_batches=10, precision="32-true")
     optimizer = policy.configure_optimizers()["optimizer"]
     decay = {id(p): group["weight_decay"] > 0 for group in optimizer.param_groups for p in group["params"]}
     params = dict(policy.named_parameters())
@@ -163,3 +164,18 @@ def test_weight_decay_goes_to_weight_matrices_by_module_type_not_by_name() -> No
     norms = [n for n, m in policy.named_modules() if isinstance(m, (torch.nn.LayerNorm, torch.nn.GroupNorm))]
     assert norms and not any(decay[id(params[f"{n}.weight"])] for n in norms if f"{n}.weight" in params)
     assert len(decay) == sum(p.requires_grad for p in policy.parameters())  # every trainable one, once
+
+
+def test_adamw_is_fused_only_where_lightning_can_clip_its_gradients() -> None:
+    """Lightning's mixed-precision plugin raises on gradient clipping with a fused optimizer (it unscales
+    inside its step): the paper-size bf16-mixed fit with gradient_clip_val must keep the unfused AdamW."""
+    from types import SimpleNamespace
+
+    from lightning.fabric.plugins.precision.amp import _optimizer_handles_unscaling
+
+    policy = tiny_cage()
+    for precision, fused in (("32-true", True), ("bf16-mixed", False), ("16-mixed", False)):
+        policy._trainer = SimpleNamespace(estimated_stepping_batches=10, precision=precision)
+        optimizer = policy.configure_optimizers()["optimizer"]
+        assert bool(optimizer.defaults["fused"]) is fused, precision
+        assert _optimizer_handles_unscaling(optimizer) is fused, precision

@@ -52,7 +52,8 @@ def test_exact_noise_prediction_has_zero_loss_and_samples_the_demonstration(
         sampled = policy.sample_actions(batch)
         torch.testing.assert_close(sampled, batch[K.ACTION], atol=1e-5, rtol=0)
         errors = policy.action_errors(sampled, batch)
-        assert float(errors["xyz_error_m"]) < 1e-5 and float(errors["width_error_m"]) < 1e-5
+        assert errors["xyz_error_m"].shape == (batch[K.ACTION].shape[0],)  # per sample
+        assert errors["xyz_error_m"].max() < 1e-5 and errors["width_error_m"].max() < 1e-5
 
 
 def test_the_sampling_scheduler_is_built_once_and_leaves_training_untouched(monkeypatch) -> None:

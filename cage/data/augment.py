@@ -126,12 +126,13 @@ class Augmenter:
       camera): ``RandomPerspective(distortion_scale=0.2, p=0.5)`` then
       ``RandomResizedCrop(image_size, scale=(0.6, 1.0), ratio=(1, 1))``, one draw per camera shared by
       its T_o frames. Other cameras get the central crop.
-    - Colour: ``RandomApply([ColorJitter(0.4, 0.4, 0.2, 0.1)], p)``, ONE draw per sample applied to
+    - Colour: ``RandomApply([ColorJitter(0.4, 0.4, 0.2, hue)], p)``, ONE draw per sample applied to
       all cameras and all T_o frames together ("same params as dinov2" in the official code).
 
     Args:
         image_size: S, side of the output crops.
         color_jitter: apply the colour jitter.
+        hue: the jitter's hue range, in [0, 0.5] (0.1 officially; 0 leaves hue alone).
         geometric_cameras: cameras that get the geometric augmentation.
         jitter_p: probability that the colour jitter is applied to a sample (0.8 officially).
     """
@@ -140,6 +141,7 @@ class Augmenter:
         self,
         image_size: int,
         color_jitter: bool = True,
+        hue: float = 0.1,
         geometric_cameras: Iterable[str] = (),
         jitter_p: float = 0.8,
     ) -> None:
@@ -147,7 +149,7 @@ class Augmenter:
         self.geometric_cameras = frozenset(geometric_cameras)
         self.color = (
             v2.RandomApply(
-                [v2.ColorJitter(brightness=0.4, contrast=0.4, saturation=0.2, hue=0.1)], p=jitter_p
+                [v2.ColorJitter(brightness=0.4, contrast=0.4, saturation=0.2, hue=hue)], p=jitter_p
             )
             if color_jitter
             else None

@@ -86,6 +86,8 @@ class DemoDataModule(L.LightningDataModule):
         frame_filter_thresholds: (translation m, rotation rad, width m) of which a frame must exceed one
             since the last kept frame to be kept; the official 5 mm, pi / 24, 5 mm.
         color_jitter: colour-jitter training images (one draw per sample, shared by cameras and frames).
+        hue_jitter: the colour jitter's hue range (official: 0.1). 0 skips its RGB-HSV round trip, over
+            half of the loader's time on 2 CPU cores.
         geometric_augmentation: random perspective + resized crop on ``geometric_cameras`` in training.
         geometric_cameras: cameras that get the geometric augmentation (the fixed ones).
         workspace_low: (x, y, z) lower corner of the normalization box in metres, in the frame the poses
@@ -108,6 +110,7 @@ class DemoDataModule(L.LightningDataModule):
         filter_frames: bool = False,
         frame_filter_thresholds: tuple[float, float, float] = (0.005, math.pi / 24, 0.005),
         color_jitter: bool = True,
+        hue_jitter: float = 0.1,
         geometric_augmentation: bool = False,
         geometric_cameras: Sequence[str] = ("fixed",),
         workspace_low: list[float] | None = None,
@@ -135,7 +138,8 @@ class DemoDataModule(L.LightningDataModule):
         self.shards = shards
         self.batch_size, self.num_workers, self.val_episodes = batch_size, num_workers, val_episodes
         self.filter_frames, self.frame_filter_thresholds = filter_frames, tuple(frame_filter_thresholds)
-        self.color_jitter, self.geometric_augmentation = color_jitter, geometric_augmentation
+        self.color_jitter, self.hue_jitter = color_jitter, hue_jitter
+        self.geometric_augmentation = geometric_augmentation
         self.geometric_cameras = tuple(geometric_cameras)
         self.workspace_low, self.workspace_high, self.width_max = workspace_low, workspace_high, width_max
         self.shuffle_buffer, self.seed, self.spec = shuffle_buffer, seed, spec
@@ -169,6 +173,7 @@ class DemoDataModule(L.LightningDataModule):
         augmenter = Augmenter(
             spec.image_size,
             color_jitter=self.color_jitter,
+            hue=self.hue_jitter,
             geometric_cameras=self.geometric_cameras if self.geometric_augmentation else (),
         )
         self.train_set = WindowStream(

@@ -12,11 +12,11 @@
 """
 
 from cage.evaluation.artifacts import format_table
+from cage.evaluation.closed_loop import evaluate, run_evaluation
 from cage.evaluation.control import ObservationHistory, PostProcess
 from cage.evaluation.ensemble import TemporalEnsemble
 from cage.evaluation.positions import generate_positions, load_positions, positions_document
 from cage.evaluation.records import TrialRecord
-from cage.evaluation.report import evaluate, run_evaluation
 from cage.evaluation.rollout import RolloutConfig, rollout, rollout_batch
 
 __all__ = [

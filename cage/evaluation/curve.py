@@ -22,8 +22,8 @@ from pathlib import Path
 from typing import Any
 
 from cage import tracking
+from cage.evaluation.closed_loop import evaluate
 from cage.evaluation.plots import plot_curve
-from cage.evaluation.report import evaluate
 from cage.utils import write_atomic
 
 SKIPPED_CHECKPOINTS = ("best", "last")  # file stems of the run's other ModelCheckpoint files

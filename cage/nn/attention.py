@@ -5,6 +5,12 @@ which is built from diffusers' `Attention` and `FeedForward` at their defaults: 
 without bias, an output projection with bias, a GEGLU feed-forward with hidden size 4 * dim, and every
 sub-layer as ``x + f(LayerNorm(x))``. The parameter layout is the same, so the counts match exactly
 (4,201,472 for one perceiver block at dim 512).
+
+Why not diffusers' `Attention` / `BasicTransformerBlock` themselves: the paper puts dropout on each
+attention block, and diffusers' `Attention` has none on the attention weights; its masks are additive
+float masks repeated per head by its processors, where the perceiver's causal mask is one boolean (N, M)
+passed to `scaled_dot_product_attention`; and this block has no sub-layer the official code does not use
+(diffusers' carries optional norms, adapters and processors). The maths and parameter counts are theirs.
 """
 
 from __future__ import annotations

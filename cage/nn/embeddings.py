@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import math
 from typing import Literal
 
 import torch
+from diffusers.models.embeddings import get_timestep_embedding
 from torch import nn
 
 
@@ -16,7 +16,7 @@ def timestep_embedding(
     downscale_freq_shift: float = 1.0,
     max_period: float = 10000,
 ) -> torch.Tensor:
-    """Sinusoidal embedding, equal to diffusers' `get_timestep_embedding` (with ``scale=1``).
+    """diffusers' `get_timestep_embedding` (``scale=1``), with the 1-D steps it assumes checked.
 
     Frequency i of the ``dim // 2`` is ``max_period ** (-i / (dim // 2 - downscale_freq_shift))``; the
     output is ``[sin, cos]`` (``[cos, sin]`` when flipped), zero-padded by one column when ``dim`` is odd.
@@ -33,16 +33,9 @@ def timestep_embedding(
     """
     if timesteps.dim() != 1:
         raise ValueError(f"timesteps must be 1-D (B,), got shape {tuple(timesteps.shape)}")
-    half = dim // 2
-    exponent = -math.log(max_period) * torch.arange(half, dtype=torch.float32, device=timesteps.device)
-    frequencies = torch.exp(exponent / (half - downscale_freq_shift))  # (half,)
-    angles = timesteps[:, None].float() * frequencies[None, :]  # (B, half)
-    embedding = torch.cat([torch.sin(angles), torch.cos(angles)], dim=-1)
-    if flip_sin_to_cos:
-        embedding = torch.cat([embedding[:, half:], embedding[:, :half]], dim=-1)
-    if dim % 2 == 1:
-        embedding = torch.nn.functional.pad(embedding, (0, 1))
-    return embedding
+    return get_timestep_embedding(
+        timesteps, dim, flip_sin_to_cos, downscale_freq_shift, scale=1, max_period=int(max_period)
+    )
 
 
 class DiffusionStepEmbedding(nn.Module):

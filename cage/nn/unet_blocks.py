@@ -10,6 +10,12 @@ Two residual blocks, because the two reference implementations really differ the
 Everything around them is shared: a `UNetLevel1D` is ``n`` residual blocks, each optionally followed by an
 attention block, then an optional down/upsampling, and it hands back its features before resampling as
 the skip connection; both UNets use the same resamplers, timestep handling and length padding.
+
+diffusers has look-alikes (`Conv1dBlock`, `Downsample1D` / `Upsample1D`, `ResidualTemporalBlock1D`): the
+same layers under other names (``conv1d`` / ``group_norm``, ``conv``), where these keep the module layout of
+the official code (Diffusion Policy's ``block.0``-``block.2``, a bare resampling conv): the parity tests
+compare layouts one to one, and a converter of official checkpoints (none yet) would rename prefixes only.
+The sinusoidal step embedding is diffusers' own (`cage.nn.embeddings.timestep_embedding`).
 """
 
 from __future__ import annotations

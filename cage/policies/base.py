@@ -2,15 +2,13 @@
 
 It owns what is the same for CAGE, DP and RISE-lite: the DDIM noise schedule, the epsilon loss, the
 denoising loop, the action codec (normalization restored from the checkpoint), optimizers and
-schedules, `predict_action` in the robot frame, and export to / loading from a policy folder.
+schedules, `predict_action` in the robot frame, and `save_pretrained` / `from_pretrained` (the folder
+format lives in `cage.policies.folder`).
 A subclass says what it observes (`data_spec`), how it encodes observations and how it predicts noise.
 """
 
 from __future__ import annotations
 
-import importlib
-import json
-import math
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Literal
@@ -20,19 +18,16 @@ import torch
 import torch.nn.functional as F
 from diffusers import DDIMScheduler
 from diffusers.optimization import get_cosine_schedule_with_warmup
-from safetensors.torch import load_file, save_file
 from torch import nn
+from torchmetrics import MeanMetric
 
 from cage import constants as K
 from cage.data.actions import ActionCodec, change_frame, invert_pose, pose10_to_matrix
 from cage.data.observation import camera_extrinsics, observation_batch
 from cage.data.spec import DataSpec
-from cage.utils import atomic_directory
+from cage.policies.folder import jsonable_config, load_policy, save_policy
 
-CONFIG_NAME = "config.json"
-WEIGHTS_NAME = "model.safetensors"
-NORMALIZER_NAME = "normalizer.json"
-MANIFEST_NAME = "manifest.json"
+ACTION_ERRORS = ("xyz_error_m", "rotation_error_deg", "width_error_m")  # val/ and test/ metrics
 CHECKPOINT_MANIFEST_KEY = "cage_data_manifest"  # the training data's manifest inside a checkpoint
 
 
@@ -100,6 +95,10 @@ class DiffusionPolicy(pl.LightningModule):
         self.sampling_scheduler = DDIMScheduler.from_config(self.noise_scheduler.config)
         self.action_codec = ActionCodec(action_representation)
         self.data_manifest: dict[str, Any] | None = None
+        # Means over every validation / test sample of all ranks (torchmetrics syncs them under DDP); their
+        # states are not persistent, so weights and checkpoints are unchanged.
+        self.val_errors = nn.ModuleDict({name: MeanMetric() for name in ACTION_ERRORS})
+        self.test_errors = nn.ModuleDict({name: MeanMetric() for name in ACTION_ERRORS})
 
     # ----------------------------------------------------------------------------------------------
     # What a subclass provides
@@ -258,14 +257,15 @@ class DiffusionPolicy(pl.LightningModule):
     def validation_step(self, batch: dict[str, Any], batch_idx: int) -> None:
         batch_size = batch[K.ACTION].shape[0]
         self.log("val/loss", self.compute_loss(batch), prog_bar=True, sync_dist=True, batch_size=batch_size)
-        errors = self.action_errors(self.sample_actions(batch), batch)
-        for name, value in errors.items():
-            self.log(f"val/{name}", value, sync_dist=True, batch_size=batch_size)
+        self._log_errors("val", self.val_errors, batch)
 
     def test_step(self, batch: dict[str, Any], batch_idx: int) -> None:
-        errors = self.action_errors(self.sample_actions(batch), batch)
-        for name, value in errors.items():
-            self.log(f"test/{name}", value, sync_dist=True, batch_size=batch[K.ACTION].shape[0])
+        self._log_errors("test", self.test_errors, batch)
+
+    def _log_errors(self, stage: str, metrics: nn.ModuleDict, batch: dict[str, Any]) -> None:
+        for name, values in self.action_errors(self.sample_actions(batch), batch).items():
+            metrics[name].update(values)
+            self.log(f"{stage}/{name}", metrics[name], batch_size=values.numel())
 
     def predict_step(self, batch: dict[str, Any], batch_idx: int) -> torch.Tensor:
         return self._decode_to_robot_frame(self.sample_actions(batch), batch)
@@ -277,18 +277,20 @@ class DiffusionPolicy(pl.LightningModule):
         return poses if camera_to_base is None else change_frame(camera_to_base, poses)
 
     def action_errors(self, sampled: torch.Tensor, batch: dict[str, Any]) -> dict[str, torch.Tensor]:
-        """Errors of sampled actions against the demonstration, in the robot frame (metres, degrees)."""
+        """Per-sample errors (B,) of sampled actions against the demonstration, each the mean over the
+        chunk, in the robot frame: ``ACTION_ERRORS`` (metres, degrees, metres)."""
         predicted = self._decode_to_robot_frame(sampled, batch)
         target = self._decode_to_robot_frame(batch[K.ACTION], batch)
         pose_p, width_p = pose10_to_matrix(predicted)
         pose_t, width_t = pose10_to_matrix(target)
         relative = pose_p[..., :3, :3].transpose(-1, -2) @ pose_t[..., :3, :3]
         cos = ((relative.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1.0, 1.0)
-        return {
-            "xyz_error_m": (pose_p[..., :3, 3] - pose_t[..., :3, 3]).norm(dim=-1).mean(),
-            "rotation_error_deg": torch.rad2deg(torch.acos(cos)).mean(),
-            "width_error_m": (width_p - width_t).abs().mean(),
-        }
+        errors = (
+            (pose_p[..., :3, 3] - pose_t[..., :3, 3]).norm(dim=-1),
+            torch.rad2deg(torch.acos(cos)),
+            (width_p - width_t).abs(),
+        )
+        return {name: error.mean(dim=-1) for name, error in zip(ACTION_ERRORS, errors, strict=True)}
 
     def configure_optimizers(self) -> dict[str, Any]:
         encoder_ids = {id(p) for p in self.encoder_parameters()}
@@ -306,7 +308,13 @@ class DiffusionPolicy(pl.LightningModule):
             }
             for (is_encoder, no_decay), params in sorted(groups.items())
         ]
-        optimizer = torch.optim.AdamW(param_groups, lr=self.lr, betas=self.betas)
+        # The fused kernel: one pass over every tensor (AdamW's per-tensor loop cost 29 ms a step on 2 CPU
+        # cores, fused 8 ms). Lightning refuses gradient clipping with it under mixed precision (it unscales
+        # inside its step), so mixed-precision fits keep the default.
+        fused = self.trainer.precision in ("32-true", "64-true") and all(
+            p.device.type in ("cpu", "cuda") for group in param_groups for p in group["params"]
+        )
+        optimizer = torch.optim.AdamW(param_groups, lr=self.lr, betas=self.betas, fused=fused)
         total_steps = max(int(self.trainer.estimated_stepping_batches), 1)
         scheduler = get_cosine_schedule_with_warmup(
             optimizer, min(self.warmup_steps, total_steps), total_steps
@@ -343,36 +351,18 @@ class DiffusionPolicy(pl.LightningModule):
             )
 
     # ----------------------------------------------------------------------------------------------
-    # Export
+    # Export (the folder format: `cage.policies.folder`)
     # ----------------------------------------------------------------------------------------------
 
     def policy_config(self) -> dict[str, Any]:
         """class_path + init_args that rebuild this policy (from the saved hyper-parameters)."""
         init_args = {k: v for k, v in dict(self.hparams).items() if not k.startswith("_")}
         cls = type(self)
-        return {"class_path": f"{cls.__module__}.{cls.__qualname__}", "init_args": _jsonable(init_args)}
+        return {"class_path": f"{cls.__module__}.{cls.__qualname__}", "init_args": jsonable_config(init_args)}
 
     def save_pretrained(self, folder: str | Path, extra_files: dict[str, str] | None = None) -> Path:
-        """Write a self-describing policy folder, atomically.
-
-        Contents: ``config.json`` (class and init args), ``model.safetensors`` (every weight except
-        frozen pretrained ones, which are referenced by name or path in the config),
-        ``normalizer.json`` (the action codec), ``manifest.json`` (the training data's manifest),
-        plus ``extra_files`` (name -> text), e.g. the resolved training config.
-        """
-        referenced = self.referenced_state_keys()
-        state = {
-            k: v.detach().cpu().contiguous() for k, v in self.state_dict().items() if k not in referenced
-        }
-        with atomic_directory(Path(folder)) as tmp:
-            save_file(state, str(tmp / WEIGHTS_NAME), metadata={"format": "pt"})
-            (tmp / CONFIG_NAME).write_text(json.dumps(self.policy_config(), indent=2))
-            (tmp / NORMALIZER_NAME).write_text(json.dumps(self.action_codec.bounds(), indent=2))
-            if self.data_manifest is not None:
-                (tmp / MANIFEST_NAME).write_text(json.dumps(self.data_manifest, indent=2))
-            for name, text in (extra_files or {}).items():
-                (tmp / name).write_text(text)
-        return Path(folder)
+        """Write a self-describing policy folder, atomically (`cage.policies.folder.save_policy`)."""
+        return save_policy(self, folder, extra_files)
 
     @classmethod
     def from_pretrained(
@@ -385,32 +375,7 @@ class DiffusionPolicy(pl.LightningModule):
             map_location: device to load onto.
             inference: put the policy in eval mode and call `prepare_for_inference` (merges LoRA).
         """
-        folder = Path(folder)
-        config_path = folder / CONFIG_NAME
-        if not config_path.is_file():
-            raise FileNotFoundError(f"{config_path}: not a cage policy folder (no {CONFIG_NAME})")
-        config = json.loads(config_path.read_text())
-        policy_cls = policy_class(config["class_path"], cls)
-        if policy_cls is None:
-            raise TypeError(f"{config_path}: class_path {config['class_path']!r} is not a {cls.__name__}")
-        policy = policy_cls(**config["init_args"])
-        state = load_file(str(folder / WEIGHTS_NAME), device=str(map_location))
-        missing, unexpected = policy.load_state_dict(state, strict=False)
-        missing = set(missing) - policy.referenced_state_keys()
-        if missing or unexpected:
-            raise KeyError(
-                f"{folder / WEIGHTS_NAME}: weights do not match {config['class_path']}: "
-                f"missing {sorted(missing)[:5]}, unexpected {sorted(unexpected)[:5]}"
-            )
-        _check_normalizer(folder / NORMALIZER_NAME, policy.action_codec.bounds())
-        manifest_path = folder / MANIFEST_NAME
-        if manifest_path.is_file():
-            policy.data_manifest = json.loads(manifest_path.read_text())
-        policy = policy.to(map_location)
-        if inference:
-            policy.eval()
-            policy.prepare_for_inference()
-        return policy
+        return load_policy(folder, cls, map_location, inference)
 
 
 def _copy_bounds(source: ActionCodec, target: ActionCodec) -> None:
@@ -428,44 +393,3 @@ def decays(module: nn.Module, name: str) -> bool:
     if isinstance(module, nn.MultiheadAttention):
         return name in ("in_proj_weight", "q_proj_weight", "k_proj_weight", "v_proj_weight")
     return isinstance(module, DECAYED_MODULES) and name == "weight"
-
-
-def policy_class(
-    class_path: str, base: type[DiffusionPolicy] = DiffusionPolicy
-) -> type[DiffusionPolicy] | None:
-    """The class a ``class_path`` names (``cage.policies.CAGE``), or None unless it subclasses ``base``."""
-    module_name, _, class_name = str(class_path).rpartition(".")
-    try:
-        found = getattr(importlib.import_module(module_name), class_name, None)
-    except ImportError:
-        return None
-    return found if isinstance(found, type) and issubclass(found, base) else None
-
-
-def _check_normalizer(path: Path, bounds: dict[str, Any]) -> None:
-    """The folder's normalizer.json must describe the normalization this code applies to its weights."""
-    if not path.is_file():
-        return
-    written = json.loads(path.read_text())
-    if "xyz_scale" not in written:
-        if bounds["representation"] == "absolute":
-            return  # absolute xyz was always mapped box -> [-1, 1]
-        raise ValueError(
-            f"{path}: no field 'xyz_scale': exported by an older cage whose relative actions were scaled "
-            f"2x larger; its actions would decode wrongly here. Retrain, or decode with that version."
-        )
-    if not torch.allclose(torch.tensor(written["xyz_scale"]), torch.tensor(bounds["xyz_scale"]), rtol=1e-5):
-        raise ValueError(
-            f"{path}: field 'xyz_scale' is {written['xyz_scale']}, but the weights' bounds give "
-            f"{bounds['xyz_scale']}: the folder's files disagree"
-        )
-
-
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, float) and not math.isfinite(value):
-        raise ValueError(f"cannot export a non-finite hyper-parameter {value!r}")
-    return value

@@ -20,7 +20,8 @@ import torch
 from cage import tracking
 from cage.constants import CONFIG_FILENAME
 from cage.data.manifest import resolve_shards
-from cage.policies.base import CHECKPOINT_MANIFEST_KEY, DiffusionPolicy, policy_class
+from cage.policies.base import CHECKPOINT_MANIFEST_KEY, DiffusionPolicy
+from cage.policies.folder import policy_class
 
 
 def load_checkpoint(

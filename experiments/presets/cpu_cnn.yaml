@@ -4,9 +4,9 @@
 # learn to find the block (README, "What limits the CPU preset"); spatial-softmax keypoints over a 21 x 21
 # map do. The boxes after the encoder are CAGE's: the causal perceiver (T_o latents) and the Attn-UNet.
 trainer:
+  # The budget: 45 minutes. make demo's 100 demonstrations (90 train episodes) make 493 steps an epoch:
+  # 15 epochs are 7,395 steps, measured at 43 minutes (2.9 steps/s); the guard keeps the budget on a slower day.
   max_epochs: 15
-  # The budget: 45 minutes. 15 epochs are ~7,400 steps, 40 minutes at the 3 steps/s measured on an idle
-  # machine; the measured make demo ran at 2 steps/s and this guard stopped it after 5,541 steps.
   max_time: "00:00:45:00"
   check_val_every_n_epoch: 5
   callbacks:
@@ -30,6 +30,10 @@ trainer:
       init_args:
         power: 0.75
         max_decay: 0.9999
+data:
+  # Brightness, contrast and saturation still jitter; the hue shift's RGB-HSV round trip was over half of
+  # the loader's time, and the loader shares the 2 cores with the step.
+  hue_jitter: 0.0
 model:
   init_args:
     encoder: cnn

@@ -265,7 +265,7 @@ class DiffusionPolicy(pl.LightningModule):
     def _log_errors(self, stage: str, metrics: nn.ModuleDict, batch: dict[str, Any]) -> None:
         for name, values in self.action_errors(self.sample_actions(batch), batch).items():
             metrics[name].update(values)
-            self.log(f"{stage}/{name}", metrics[name], batch_size=values.numel())
+            self.log(f"{stage}/{name}", metrics[name])  # the metric weighs by its own sample count
 
     def predict_step(self, batch: dict[str, Any], batch_idx: int) -> torch.Tensor:
         return self._decode_to_robot_frame(self.sample_actions(batch), batch)

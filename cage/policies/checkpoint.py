@@ -63,7 +63,7 @@ def load_checkpoint(
         )
     if "state_dict" not in checkpoint:
         raise ValueError(f"{path}: field 'state_dict' is missing: the checkpoint holds no weights")
-    policy_cls = policy_class(hparams["_class_path"])
+    policy_cls = policy_class(hparams["_class_path"], DiffusionPolicy)
     if policy_cls is None:
         raise ValueError(
             f"{path}: hyper_parameters._class_path {hparams['_class_path']!r} is not a DiffusionPolicy"

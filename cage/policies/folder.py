@@ -81,11 +81,8 @@ def load_policy(
     return policy
 
 
-def policy_class(class_path: str, base: type[DiffusionPolicy] | None = None) -> type[DiffusionPolicy] | None:
-    """The class a ``class_path`` names (``cage.policies.CAGE``), or None unless it subclasses ``base``
-    (default: `DiffusionPolicy`)."""
-    if base is None:
-        from cage.policies.base import DiffusionPolicy as base
+def policy_class(class_path: str, base: type[DiffusionPolicy]) -> type[DiffusionPolicy] | None:
+    """The class a ``class_path`` names (``cage.policies.CAGE``), or None unless it subclasses ``base``."""
     module_name, _, class_name = str(class_path).rpartition(".")
     try:
         found = getattr(importlib.import_module(module_name), class_name, None)

@@ -24,8 +24,12 @@ test: install
 # The main job on the built-in simulated benchmark: 100 scripted Transport demonstrations, make demo's CPU
 # preset of CAGE (a small keypoint CNN, the causal perceiver, the Attn-UNet) trained on them, its learning
 # curve (closed-loop L0 success of the kept checkpoints), the evaluation at L0, L1 (background, object,
-# camera) and L2, and which of its inputs the trained policy uses (held-out episodes).
+# camera) and L2, and which of its inputs the trained policy uses (held-out episodes). The simulator waits
+# for the policy, so it predicts at every control step (the official 4 is a real robot's latency budget:
+# a prediction must fit in 0.4 s); on the same policy that raised L0 drop from 0.53 / 0.47 to 0.67 / 0.73
+# (seeds 0 / 1, README).
 DEMO_EPISODES ?= 100
+DEMO_EVAL = --task transport --inference_interval 1
 DEMO_RUN = "$$(ls -td $(DEMO_DIR)/runs/*/*/ | head -1)"
 demo: install
 	$(CAGE) data generate --task transport --episodes $(DEMO_EPISODES) --workers 2 --image_size 128 \
@@ -33,8 +37,8 @@ demo: install
 	$(CAGE) fit --config experiments/transport.yaml --config experiments/presets/cpu.yaml \
 		--config experiments/presets/cpu_cnn.yaml --data.shards $(DEMO_DIR)/shards \
 		--trainer.default_root_dir $(DEMO_DIR)/runs
-	$(CAGE) curve --run $(DEMO_RUN) --task transport --trials 6 --out $(DEMO_DIR)/curve
-	$(CAGE) evaluate --ckpt $(DEMO_RUN)policy --task transport \
+	$(CAGE) curve --run $(DEMO_RUN) $(DEMO_EVAL) --trials 6 --out $(DEMO_DIR)/curve
+	$(CAGE) evaluate --ckpt $(DEMO_RUN)policy $(DEMO_EVAL) \
 		--levels default --trials 15 --out $(DEMO_DIR)/evaluation
 	$(CAGE) reliance --ckpt $(DEMO_RUN)policy --shards $(DEMO_DIR)/shards \
 		--out $(DEMO_DIR)/evaluation/reliance.json

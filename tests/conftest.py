@@ -47,5 +47,16 @@ def synthetic_shards(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def assert_same_bounds(actual: dict, expected: dict) -> None:
     """Action-codec bounds (as from `ActionCodec.bounds()`) agree to float32 precision."""
     assert actual["representation"] == expected["representation"]
-    for key in ("workspace_low", "workspace_high", "width_max"):
+    for key in ("workspace_low", "workspace_high", "width_max", "reach"):
         assert actual[key] == pytest.approx(expected[key], abs=1e-6), key
+
+
+def random_rotations(n: int, generator: torch.Generator) -> torch.Tensor:
+    """(n, 3, 3) rotations from random unit quaternions (uniform over SO(3))."""
+    w, x, y, z = torch.nn.functional.normalize(torch.randn(n, 4, generator=generator, dtype=torch.float64)).T
+    rows = [
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ]
+    return torch.stack([torch.stack(row, -1) for row in rows], -2)

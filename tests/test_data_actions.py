@@ -1,5 +1,7 @@
 """Pose math and the action codec (cage/data/actions.py)."""
 
+import math
+
 import pytest
 import torch
 
@@ -11,19 +13,9 @@ from cage.data.actions import (
     pose10_to_matrix,
     rot6d_to_matrix,
 )
+from tests.conftest import random_rotations
 
 LOW, HIGH, WIDTH_MAX = (0.2, -0.4, 0.0), (0.8, 0.4, 0.4), 0.1
-
-
-def random_rotations(n: int, generator: torch.Generator) -> torch.Tensor:
-    """(n, 3, 3) rotations from random unit quaternions (uniform over SO(3))."""
-    w, x, y, z = torch.nn.functional.normalize(torch.randn(n, 4, generator=generator, dtype=torch.float64)).T
-    rows = [
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ]
-    return torch.stack([torch.stack(row, -1) for row in rows], -2)
 
 
 def random_poses(shape: tuple[int, ...], generator: torch.Generator) -> torch.Tensor:
@@ -96,19 +88,37 @@ def test_absolute_encoding_maps_the_box_to_unit_range():
     assert torch.allclose(encoded[0, 1, [0, 1, 2, 9]], torch.ones(4))
 
 
-def test_relative_moves_within_the_box_stay_in_unit_range():
-    # DDIM clips its clean-sample estimates to [-1, 1]: a relative chunk must never need more.
-    codec = ActionCodec("relative", LOW, HIGH, WIDTH_MAX)
-    identity6d = [1.0, 0, 0, 0, 1, 0]
-    reference, _ = pose10_to_matrix(torch.tensor([[*LOW, *identity6d, 0.0]]))
-    across = codec.encode(torch.tensor([[[*HIGH, *identity6d, 0.0]]]), reference)
-    assert torch.allclose(across[0, 0, :3], torch.ones(3))  # corner to corner is 1 per axis
+def test_relative_chunks_within_reach_stay_in_unit_range_whatever_the_reference_rotation():
+    # DDIM clips its clean-sample estimates to [-1, 1]: a relative chunk must never need more, also when
+    # the reference is turned so that an offset along one axis lands on another.
     generator = torch.Generator().manual_seed(5)
-    low, high = torch.tensor(LOW), torch.tensor(HIGH)
-    points = low + (high - low) * torch.rand(64, 2, 3, generator=generator)
-    poses = torch.cat([points, torch.tensor(identity6d).expand(64, 2, 6), torch.zeros(64, 2, 1)], -1)
-    reference, _ = pose10_to_matrix(poses[:, 0])
-    assert codec.encode(poses[:, 1:], reference)[..., :3].abs().max() <= 1.0
+    reach = 0.3
+    codec = ActionCodec("relative", LOW, HIGH, WIDTH_MAX, reach=reach)
+    reference = torch.eye(4, dtype=torch.float64).repeat(256, 1, 1)
+    reference[:, :3, :3] = random_rotations(256, generator)
+    reference[:, :3, 3] = torch.tensor(LOW) + (torch.tensor(HIGH) - torch.tensor(LOW)) * torch.rand(
+        256, 3, generator=generator, dtype=torch.float64
+    )
+    direction = torch.randn(256, 8, 3, generator=generator, dtype=torch.float64)
+    direction = direction / direction.norm(dim=-1, keepdim=True)
+    length = reach * torch.rand(256, 8, 1, generator=generator, dtype=torch.float64)
+    length[:, 0] = reach  # the longest move of the data
+    pose = torch.eye(4, dtype=torch.float64).repeat(256, 8, 1, 1)
+    pose[..., :3, :3] = random_rotations(256 * 8, generator).reshape(256, 8, 3, 3)
+    pose[..., :3, 3] = reference[:, None, :3, 3] + length * direction
+    xyz = codec.double().encode(matrix_to_pose10(pose, torch.zeros(256, 8)), reference)[..., :3]
+    assert xyz.abs().max() <= 1.0
+    assert torch.allclose(xyz[:, 0].norm(dim=-1), torch.ones(256, dtype=torch.float64))  # reach -> 1
+
+
+def test_default_reach_is_the_box_diagonal_so_any_move_inside_the_box_stays_in_unit_range():
+    codec = ActionCodec("relative", LOW, HIGH, WIDTH_MAX)
+    assert float(codec.reach) == pytest.approx(math.dist(LOW, HIGH))
+    # The official scale (box extent per axis) fails here: a move across x (0.6 m) turned onto z (0.4 m).
+    reference, _ = pose10_to_matrix(torch.tensor([[*LOW, 0.0, 0, 1, 0, 1, 0, 0.0]]))  # tool z along base x
+    across = codec.encode(torch.tensor([[[HIGH[0], LOW[1], LOW[2], 0.0, 0, 1, 0, 1, 0, 0.0]]]), reference)
+    assert across[0, 0, 2] * math.dist(LOW, HIGH) == pytest.approx(HIGH[0] - LOW[0], abs=1e-6)
+    assert across[..., :3].abs().max() <= 1.0
 
 
 def test_codec_rejects_bad_input():
@@ -119,3 +129,5 @@ def test_codec_rejects_bad_input():
         codec.encode(torch.zeros(1, 2, 9), torch.eye(4)[None])
     with pytest.raises(ValueError, match="high > low"):
         ActionCodec("absolute", HIGH, LOW, WIDTH_MAX)
+    with pytest.raises(ValueError, match="reach must be > 0"):
+        ActionCodec("relative", LOW, HIGH, WIDTH_MAX, reach=0.0)

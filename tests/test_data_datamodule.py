@@ -400,10 +400,13 @@ def test_frame_filter_serves_windows_over_the_kept_frames(tmp_path):
         DemoDataModule(str(tmp_path / "set"), filter_frames=True, frame_filter_thresholds=(0.005, -1.0, 0.0))
 
 
-def test_verify_shards_reads_proprio_and_names_the_shard_and_episode(shard_dir, tmp_path):
+def test_verify_shards_reads_poses_and_names_the_shard_and_episode(shard_dir, tmp_path):
     shard_set = resolve_shards(shard_dir)
-    proprio = verify_shards(shard_set, SPEC.cameras)
-    assert sorted(proprio) == list(range(NUM_EPISODES)) and proprio[0].shape == (NUM_FRAMES, 10)
+    poses = verify_shards(shard_set, SPEC.cameras)
+    assert sorted(poses) == list(range(NUM_EPISODES))
+    episode = next(e for _, e in iter_episodes(shard_set))
+    np.testing.assert_array_equal(poses[0][0], episode.proprio)
+    np.testing.assert_array_equal(poses[0][1], episode.action)
     broken = shutil.copytree(shard_dir, tmp_path / "set")
     shard = broken / "shard-000001.tar"
     with tarfile.open(shard_dir / "shard-000001.tar") as source, tarfile.open(shard, "w") as target:

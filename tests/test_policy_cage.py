@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from safetensors.torch import load_file, save_file
 from transformers import Dinov2Config, Dinov2Model
 
 from cage import constants as K
@@ -93,7 +94,7 @@ def test_sampling_and_predict_action_shapes() -> None:
 def test_export_round_trip_gives_the_same_actions(tmp_path: Path) -> None:
     torch.manual_seed(0)
     policy = tiny_cage().eval()
-    policy.action_codec.set_bounds([0.1, -0.3, 0.0], [0.7, 0.3, 0.4], 0.09)
+    policy.action_codec.set_bounds([0.1, -0.3, 0.0], [0.7, 0.3, 0.4], 0.09, reach=0.2)
     policy.save_pretrained(tmp_path / "policy")
     loaded = DiffusionPolicy.from_pretrained(tmp_path / "policy")  # merges LoRA for inference
     assert isinstance(loaded, CAGE)
@@ -111,8 +112,6 @@ def test_pretrained_base_is_referenced_not_copied(tmp_path: Path) -> None:
     base.save_pretrained(tmp_path / "dinov2")
     policy = tiny_cage(backbone=str(tmp_path / "dinov2"), backbone_overrides=None).eval()
     policy.save_pretrained(tmp_path / "policy")
-    from safetensors.torch import load_file
-
     saved = load_file(str(tmp_path / "policy" / "model.safetensors"))
     assert not policy.referenced_state_keys() & set(saved)
     assert all(not k.startswith("encoder.") or "lora_" in k or "projections" in k for k in saved)
@@ -136,6 +135,15 @@ def test_folder_with_another_normalization_is_refused(tmp_path: Path) -> None:
         DiffusionPolicy.from_pretrained(tmp_path / "policy")
     path.write_text(json.dumps({k: v for k, v in normalizer.items() if k != "xyz_scale"}))
     with pytest.raises(ValueError, match=r"normalizer.json: no field 'xyz_scale'"):
+        DiffusionPolicy.from_pretrained(tmp_path / "policy")
+
+
+def test_folder_from_before_the_reach_is_refused(tmp_path: Path) -> None:
+    """Weights without ``action_codec.reach`` were exported when relative xyz was scaled per box axis."""
+    tiny_cage().save_pretrained(tmp_path / "policy")
+    weights = tmp_path / "policy" / "model.safetensors"
+    save_file({k: v for k, v in load_file(str(weights)).items() if k != "action_codec.reach"}, str(weights))
+    with pytest.raises(ValueError, match=r"model.safetensors: no 'action_codec.reach': exported by an older"):
         DiffusionPolicy.from_pretrained(tmp_path / "policy")
 
 

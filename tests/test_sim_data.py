@@ -7,13 +7,18 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from cage.cli import main
-from cage.data.datamodule import split_episodes
+from cage.constants import ACTION, EPISODE_INDEX, FRAME_INDEX, REFERENCE_POSE
+from cage.data.datamodule import DemoDataModule, split_episodes
 from cage.data.shards import iter_episodes, resolve_shards
 from cage.data.sources.sim import generate
+from cage.data.spec import DataSpec
+from cage.data.windows import chunk_reach
 from cage.evaluation.positions import demo_positions, load_positions
 from cage.sim.experts import transport as transport_expert
+from tests.conftest import random_rotations
 
 SIZE = 32
 
@@ -49,6 +54,31 @@ def test_generated_shards_load_with_depth_and_calibration(sim_shards: Path) -> N
         assert 0.0 < gap.max() < 0.06
         assert episode.action[:, 9].min() < 0.02 < episode.action[:, 9].max(), "the gripper closes and opens"
     assert [e.metadata["seed"] for e in episodes] == [5, 6]
+
+
+def test_no_relative_training_target_leaves_the_clip_range_whatever_the_reference_rotation(
+    sim_shards: Path,
+) -> None:
+    # The demo's data: every served chunk, also re-encoded against randomly turned references.
+    spec = DataSpec(("fixed", "in_hand"), obs_horizon=2, action_horizon=20, image_size=28, resize_size=32)
+    datamodule = DemoDataModule(str(sim_shards), batch_size=64, num_workers=0, val_episodes=0, spec=spec)
+    datamodule.setup("fit")
+    codec = datamodule.action_codec
+    reaches = [chunk_reach(e.proprio, e.action, 20) for _, e in iter_episodes(resolve_shards(sim_shards))]
+    assert float(codec.reach) == pytest.approx(max(reaches))
+    generator = torch.Generator().manual_seed(0)
+    targets, turned, served = [], [], set()
+    for batch in datamodule.train_dataloader():
+        served |= set(zip(batch[EPISODE_INDEX].tolist(), batch[FRAME_INDEX].tolist(), strict=True))
+        targets.append(batch[ACTION][..., :3])
+        action = codec.decode(batch[ACTION], batch[REFERENCE_POSE])
+        reference = batch[REFERENCE_POSE].clone()
+        reference[:, :3, :3] = random_rotations(len(reference), generator).float()
+        turned.append(codec.encode(action, reference)[..., :3])
+    targets, turned = torch.cat(targets), torch.cat(turned)
+    assert len(served) == sum(e["num_frames"] for e in resolve_shards(sim_shards).episodes)
+    assert targets.abs().max() <= 1.0 + 1e-6 and turned.abs().max() <= 1.0 + 1e-6
+    assert targets.norm(dim=-1).max() == pytest.approx(1.0, abs=1e-5)  # the longest chunk reaches 1
 
 
 def test_parallel_workers_write_the_same_episodes(sim_shards: Path, tmp_path: Path) -> None:

@@ -10,6 +10,7 @@ decoded by Gram-Schmidt, as the official CAGE code does.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Literal
 
@@ -84,11 +85,11 @@ class ActionCodec(nn.Module):
 
     - ``absolute``: xyz is mapped from the workspace box to [-1, 1] per axis.
     - ``relative``: each pose becomes ``inv(reference) @ pose`` with the reference the TCP pose at the
-      last observation; the relative xyz is divided per axis by the box's extent ``high - low`` (no
-      shift), so a move across the whole box is 1: relative chunks of poses inside the box stay within
-      [-1, 1], the range DDIM's ``clip_sample`` keeps. That is the official code's scale (it applies the
-      relative transform to xyz already squashed to [0, 1]); we transform metric coordinates and scale
-      afterwards, so the rotation acts on true geometry.
+      last observation; the relative xyz is divided on every axis by ``reach``, the longest translation
+      of a chunk from its reference in the training data. A rigid transform keeps lengths, so whatever
+      the reference's rotation (or the frame the poses are in), training chunks stay within [-1, 1], the
+      range DDIM's ``clip_sample`` keeps. (The official code divides by the workspace box's extent per
+      axis instead: a rotated reference turns an x offset onto an axis of smaller extent, past 1.)
     - rot6d is left as it is (already in [-1, 1]); width is always absolute, ``2 * w / width_max - 1``.
 
     No clipping, as in the official code: poses outside the box map outside [-1, 1].
@@ -98,6 +99,8 @@ class ActionCodec(nn.Module):
         workspace_low: lower corner (x, y, z) of the workspace box in metres.
         workspace_high: upper corner (x, y, z) of the workspace box in metres.
         width_max: gripper width in metres that maps to +1.
+        reach: metres of relative translation that map to 1 (``chunk_reach`` of the data); None takes
+            the box's diagonal, the longest move between two poses inside it.
     """
 
     def __init__(
@@ -106,6 +109,7 @@ class ActionCodec(nn.Module):
         workspace_low: Sequence[float] = DEFAULT_WORKSPACE_LOW,
         workspace_high: Sequence[float] = DEFAULT_WORKSPACE_HIGH,
         width_max: float = DEFAULT_WIDTH_MAX,
+        reach: float | None = None,
     ) -> None:
         super().__init__()
         if representation not in ("relative", "absolute"):
@@ -114,9 +118,12 @@ class ActionCodec(nn.Module):
         self.register_buffer("workspace_low", torch.zeros(3))
         self.register_buffer("workspace_high", torch.ones(3))
         self.register_buffer("width_max", torch.tensor(1.0))
-        self.set_bounds(workspace_low, workspace_high, width_max)
+        self.register_buffer("reach", torch.tensor(1.0))
+        self.set_bounds(workspace_low, workspace_high, width_max, reach)
 
-    def set_bounds(self, low: Sequence[float], high: Sequence[float], width_max: float) -> None:
+    def set_bounds(
+        self, low: Sequence[float], high: Sequence[float], width_max: float, reach: float | None = None
+    ) -> None:
         """Replace the normalization bounds (the data module's, copied in before training)."""
         low, high, width_max = [float(v) for v in low], [float(v) for v in high], float(width_max)
         if len(low) != 3 or len(high) != 3 or not all(h > lo for lo, h in zip(low, high, strict=True)):
@@ -125,9 +132,14 @@ class ActionCodec(nn.Module):
             )
         if not width_max > 0:
             raise ValueError(f"width_max must be > 0, got {width_max=}")
+        if reach is None:
+            reach = math.dist(low, high)
+        if not reach > 0:
+            raise ValueError(f"reach must be > 0, got {reach=}")
         self.workspace_low.copy_(torch.tensor(low))
         self.workspace_high.copy_(torch.tensor(high))
         self.width_max.fill_(width_max)
+        self.reach.fill_(float(reach))
 
     def bounds(self) -> dict[str, list[float] | float]:
         """The bounds as plain numbers (for manifests and exported policies).
@@ -140,13 +152,15 @@ class ActionCodec(nn.Module):
             "workspace_low": self.workspace_low.tolist(),
             "workspace_high": self.workspace_high.tolist(),
             "width_max": float(self.width_max),
+            "reach": float(self.reach),
             "xyz_scale": self._scale().tolist(),
         }
 
     def _scale(self) -> torch.Tensor:
-        """Normalized units per metre of xyz: [low, high] -> [-1, 1] absolute, a box extent -> 1 relative."""
-        extent = self.workspace_high - self.workspace_low
-        return (2.0 if self.representation == "absolute" else 1.0) / extent
+        """Normalized units per metre of xyz, per axis: box -> [-1, 1] absolute, reach -> 1 relative."""
+        if self.representation == "absolute":
+            return 2.0 / (self.workspace_high - self.workspace_low)
+        return (1.0 / self.reach).expand(3)
 
     def encode(self, pose10: torch.Tensor, reference: torch.Tensor | None = None) -> torch.Tensor:
         """Robot-frame poses -> normalized.

@@ -31,7 +31,7 @@ from cage.data.manifest import (
 )
 from cage.data.spec import DataSpec
 from cage.data.stream import EpochDataLoader, WindowStream
-from cage.data.windows import moving_frames
+from cage.data.windows import chunk_reach, moving_frames
 
 
 def split_episodes(
@@ -96,6 +96,9 @@ class DemoDataModule(L.LightningDataModule):
             box around that robot-frame box, through the manifest's ``camera_to_base``).
         workspace_high: (x, y, z) upper corner, given together with ``workspace_low``.
         width_max: gripper width mapped to +1; None: the largest width in the manifest statistics.
+        reach: metres of relative translation mapped to 1 (relative actions); None: the longest
+            translation of a served action chunk from its reference pose over all episodes
+            (`chunk_reach`), so that no training target leaves DDIM's clip range.
         shuffle_buffer: windows per worker in the streaming shuffle.
         seed: seed of the validation split, epoch permutations, shuffling and augmentation.
         spec: what to serve; None takes ``trainer.lightning_module.data_spec`` in `setup`.
@@ -116,6 +119,7 @@ class DemoDataModule(L.LightningDataModule):
         workspace_low: list[float] | None = None,
         workspace_high: list[float] | None = None,
         width_max: float | None = None,
+        reach: float | None = None,
         shuffle_buffer: int = 1000,
         seed: int = 42,
         spec: DataSpec | None = None,
@@ -142,6 +146,7 @@ class DemoDataModule(L.LightningDataModule):
         self.geometric_augmentation = geometric_augmentation
         self.geometric_cameras = tuple(geometric_cameras)
         self.workspace_low, self.workspace_high, self.width_max = workspace_low, workspace_high, width_max
+        self.reach = reach
         self.shuffle_buffer, self.seed, self.spec = shuffle_buffer, seed, spec
         # Built in `setup`.
         self.manifest: dict[str, Any] | None = None
@@ -156,10 +161,17 @@ class DemoDataModule(L.LightningDataModule):
         check_cameras(shard_set, spec.cameras, spec.depth_cameras)
         if spec.action_frame is not None:
             check_action_frame(shard_set, spec.action_frame)
-        proprio = verify_shards(shard_set, spec.cameras, spec.depth_cameras)
+        poses = verify_shards(shard_set, spec.cameras, spec.depth_cameras)
         self.manifest = shard_set.manifest
+        frames = self._kept_frames(shard_set, poses) if self.filter_frames else None
         bounds = self._bounds(shard_set, spec.action_frame)
-        self.action_codec = ActionCodec(spec.action_representation, *bounds)
+        reach = self.reach
+        if reach is None:
+            reach = max(
+                chunk_reach(*(a if frames is None else a[frames[e]] for a in poses[e]), spec.action_horizon)
+                for e in poses
+            )
+        self.action_codec = ActionCodec(spec.action_representation, *bounds, reach=reach)
         train, val = split_episodes([e["index"] for e in shard_set.episodes], self.val_episodes, self.seed)
         rank, world_size = (self.trainer.global_rank, self.trainer.world_size) if self.trainer else (0, 1)
         common = dict(
@@ -168,7 +180,7 @@ class DemoDataModule(L.LightningDataModule):
             batch_size=self.batch_size,
             rank=rank,
             world_size=world_size,
-            frames=self._kept_frames(shard_set, proprio) if self.filter_frames else None,
+            frames=frames,
         )
         augmenter = Augmenter(
             spec.image_size,
@@ -228,9 +240,12 @@ class DemoDataModule(L.LightningDataModule):
             )
         return spec
 
-    def _kept_frames(self, shard_set: ShardSet, proprio: dict[int, np.ndarray]) -> dict[int, np.ndarray]:
+    def _kept_frames(
+        self, shard_set: ShardSet, poses: dict[int, tuple[np.ndarray, np.ndarray]]
+    ) -> dict[int, np.ndarray]:
         frames = {
-            episode: moving_frames(poses, *self.frame_filter_thresholds) for episode, poses in proprio.items()
+            episode: moving_frames(proprio, *self.frame_filter_thresholds)
+            for episode, (proprio, _) in poses.items()
         }
         kept, recorded = sum(map(len, frames.values())), sum(e["num_frames"] for e in shard_set.episodes)
         translation, rotation, width = self.frame_filter_thresholds

@@ -235,17 +235,18 @@ def box_in_camera_frame(
 
 def verify_shards(
     shard_set: ShardSet, cameras: Collection[str], depth_cameras: Collection[str] = ()
-) -> dict[int, np.ndarray]:
+) -> dict[int, tuple[np.ndarray, np.ndarray]]:
     """Cheap integrity check before training: read only the tar headers and compare them to the manifest.
 
     Catches a truncated or corrupt tar, a missing episode, and an episode missing frames of a camera
-    (or depth) that the spec asks for, without decoding any image. The small ``proprio.npy`` members are
-    read in the same pass, for planning from poses (the frame filter) without a second scan of the tars.
+    (or depth) that the spec asks for, without decoding any image. The small ``proprio.npy`` and
+    ``action.npy`` members are read in the same pass, for planning from poses (the frame filter, the
+    chunks' reach) without a second scan of the tars.
 
     Returns:
-        episode index -> float32 (T, 10) proprio of the selected episodes.
+        episode index -> float32 (T, 10) proprio and (T, 10) actions of the selected episodes.
     """
-    proprio: dict[int, np.ndarray] = {}
+    poses: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     for shard in shard_set.shards:
         entries = [e for e in shard_set.episodes if e["shard"] == shard.name]
         try:
@@ -253,9 +254,10 @@ def verify_shards(
                 names = tar.getnames()
                 by_name = {member.name: member for member in tar.getmembers()}
                 raw = {
-                    e["key"]: tar.extractfile(by_name[name]).read()
+                    name: tar.extractfile(by_name[name]).read()
                     for e in entries
-                    if (name := f"{e['key']}.proprio.npy") in by_name
+                    for file in ("proprio", "action")
+                    if (name := f"{e['key']}.{file}.npy") in by_name
                 }
         except (tarfile.TarError, OSError, EOFError) as exc:
             raise ShardError(f"{shard}: corrupt or truncated tar ({exc})") from exc
@@ -272,17 +274,20 @@ def verify_shards(
                         f"{shard}: episode {key} has {members[(key, stream)]} '{stream}' frames; the spec "
                         f"needs them and {shard_set.manifest_path} says {num_frames}"
                     )
-            try:
-                array = np.load(io.BytesIO(raw[key]), allow_pickle=False)
-            except ValueError as exc:
-                raise ShardError(f"{shard}: episode {key} has an unreadable 'proprio.npy' ({exc})") from exc
-            if array.shape != (num_frames, 10):
-                raise ShardError(
-                    f"{shard}: episode {key} 'proprio.npy' has shape {array.shape}; "
-                    f"{shard_set.manifest_path} says {num_frames} frames of 10 values"
-                )
-            proprio[entry["index"]] = array
-    return proprio
+            arrays = []
+            for file in ("proprio.npy", "action.npy"):
+                try:
+                    array = np.load(io.BytesIO(raw[f"{key}.{file}"]), allow_pickle=False)
+                except ValueError as exc:
+                    raise ShardError(f"{shard}: episode {key} has an unreadable '{file}' ({exc})") from exc
+                if array.shape != (num_frames, 10):
+                    raise ShardError(
+                        f"{shard}: episode {key} '{file}' has shape {array.shape}; "
+                        f"{shard_set.manifest_path} says {num_frames} frames of 10 values"
+                    )
+                arrays.append(array)
+            poses[entry["index"]] = (arrays[0], arrays[1])
+    return poses
 
 
 def _count_members(names: list[str]) -> collections.Counter[tuple[str, str]]:

@@ -89,6 +89,25 @@ def moving_frames(
     return np.asarray(kept, dtype=np.int64)
 
 
+def chunk_reach(proprio: np.ndarray, action: np.ndarray, action_horizon: int) -> float:
+    """The longest translation of an action chunk from its reference pose, over an episode's windows.
+
+    The reference of the window at row ``t`` is the proprio pose there (the last observation); its chunk
+    is rows t..t+T_a-1 of the actions, clipped at the end as `window_indices` does. Lengths do not
+    depend on the frame, so it holds in the robot frame and in any camera's.
+
+    Args:
+        proprio: (T, 10) measured poses. action: (T, 10) commanded poses. action_horizon: T_a.
+
+    Returns:
+        The largest ``|action[t + i].xyz - proprio[t].xyz|``, metres.
+    """
+    num_frames = len(proprio)
+    rows = np.minimum(np.arange(num_frames)[:, None] + np.arange(action_horizon), num_frames - 1)  # (T, T_a)
+    offsets = action[rows, :3].astype(np.float64) - proprio[:, None, :3].astype(np.float64)  # (T, T_a, 3)
+    return float(np.linalg.norm(offsets, axis=-1).max())
+
+
 @dataclass
 class DecodedEpisode:
     """One episode in the form windows are cut from, decoded once per pass.

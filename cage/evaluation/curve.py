@@ -59,6 +59,8 @@ def learning_curve(
     seed: int = 0,
     device: str = "cpu",
     max_steps: int | None = None,
+    inference_interval: int = 4,
+    ensemble_horizon: int = 12,
     track: bool = True,
 ) -> dict[str, Any]:
     """Evaluate every kept checkpoint of a run at one level; write the curve.
@@ -73,6 +75,8 @@ def learning_curve(
         seed: evaluation seed (the same positions and noise at every checkpoint).
         device: torch device of the policies.
         max_steps: cut episodes after this many control steps (default: the task's).
+        inference_interval: control steps between two predictions (official: 4), as `evaluate`'s.
+        ensemble_horizon: leading steps of each chunk in the temporal ensemble, as `evaluate`'s.
         track: log each evaluation and the figure on the run (when it was tracked).
 
     Returns:
@@ -98,6 +102,7 @@ def learning_curve(
         results = evaluate(
             folder, task, levels=levels, level_names=[level], trials=trials,
             out=out / f"step-{step}", seed=seed, video=False, device=device, max_steps=max_steps,
+            inference_interval=inference_interval, ensemble_horizon=ensemble_horizon,
         )  # fmt: skip
         reference = tracking.read_run_reference(folder) if track else None
         if reference is not None:
@@ -118,6 +123,8 @@ def learning_curve(
         "levels_file": str(levels),
         "trials": trials,
         "seed": seed,
+        "inference_interval": inference_interval,
+        "ensemble_horizon": ensemble_horizon,
         "stages": list(results["stages"]),
         "points": points,
     }

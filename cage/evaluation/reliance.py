@@ -64,6 +64,7 @@ def policy_reliance(
         workspace_low=bounds["workspace_low"],
         workspace_high=bounds["workspace_high"],
         width_max=bounds["width_max"],
+        reach=bounds["reach"],
         seed=split_seed,
         spec=policy.data_spec,
     )

@@ -348,6 +348,7 @@ class DiffusionPolicy(pl.LightningModule):
                 state["action_codec.workspace_low"].tolist(),
                 state["action_codec.workspace_high"].tolist(),
                 float(state["action_codec.width_max"]),
+                float(state["action_codec.reach"]),
             )
 
     # ----------------------------------------------------------------------------------------------
@@ -379,7 +380,12 @@ class DiffusionPolicy(pl.LightningModule):
 
 
 def _copy_bounds(source: ActionCodec, target: ActionCodec) -> None:
-    target.set_bounds(source.workspace_low.tolist(), source.workspace_high.tolist(), float(source.width_max))
+    target.set_bounds(
+        source.workspace_low.tolist(),
+        source.workspace_high.tolist(),
+        float(source.width_max),
+        float(source.reach),
+    )
 
 
 # Modules whose weight matrices get weight decay (minGPT's rule, as the official CAGE code's optim groups):

@@ -65,6 +65,14 @@ def load_policy(
     state = load_file(str(folder / WEIGHTS_NAME), device=str(map_location))
     missing, unexpected = policy.load_state_dict(state, strict=False)
     missing = set(missing) - policy.referenced_state_keys()
+    if "action_codec.reach" in missing and policy.action_codec.representation == "absolute":
+        missing.remove("action_codec.reach")  # absolute xyz never used it
+    elif "action_codec.reach" in missing:
+        raise ValueError(
+            f"{folder / WEIGHTS_NAME}: no 'action_codec.reach': exported by an older cage that scaled "
+            "relative actions by the workspace box's extent per axis; its actions would decode wrongly "
+            "here. Retrain, or decode with that version."
+        )
     if missing or unexpected:
         raise KeyError(
             f"{folder / WEIGHTS_NAME}: weights do not match {config['class_path']}: "

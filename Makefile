@@ -15,7 +15,7 @@ install: $(VENV)/.installed
 $(VENV)/.installed: pyproject.toml Makefile
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet $(TORCH_SPEC) -e '.[dev,sim]'
+	$(PY) -m pip install --quiet $(TORCH_SPEC) -e '.[dev,sim,lerobot]'
 	touch $@
 
 test: install

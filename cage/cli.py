@@ -9,8 +9,12 @@
   demonstrations in the simulator's training scene (`cage.data.sources.sim`).
 - ``cage data positions --shards DIR --out FILE [--split train]``: the demonstrations' initial layouts,
   for ``cage evaluate --positions FILE``.
+- ``cage data convert lerobot --root DIR --out DIR --cameras fixed=KEY,in_hand=KEY --state.position ...``:
+  a LeRobot dataset folder (v2.1 / v3.0) as shards (`cage.data.sources.lerobot`).
 - ``cage export --ckpt RUN/checkpoints/last.ckpt [--out DIR]``: a training checkpoint as a policy folder
   (`cage.policies.checkpoint`), to evaluate any point of a run.
+- ``cage import official-cage --ckpt PATH --config CONFIG.yaml [--backbone DIR] --out DIR``: a checkpoint
+  trained with the official CAGE code as a policy folder (`cage.policies.official`).
 - ``cage evaluate --ckpt POLICY --task transport [--levels default] [--trials 15] --out DIR``: closed-loop
   evaluation in the simulator, stage-wise success per generalization level (`cage.evaluation`); the
   results are recorded on the policy's MLflow run, at the training step of its weights. POLICY: a
@@ -38,8 +42,11 @@ from cage.utils import limit_threads
 EXTRA_COMMANDS = {
     "describe": "parameter counts of the configured policy (offline, meta device)",
     "data": "write data sets: `cage data {synthetic,generate} --out DIR --episodes N` (generate: --task); "
-    "`cage data positions --shards DIR --out FILE`: the demonstrations' starts",
+    "`cage data positions --shards DIR --out FILE`: the demonstrations' starts; "
+    "`cage data convert lerobot --root DIR --out DIR --cameras NAME=KEY,... --state.position ...`",
     "export": "a training checkpoint as a policy folder: `cage export --ckpt RUN/checkpoints/last.ckpt`",
+    "import": "a checkpoint of the official CAGE code as a policy folder: "
+    "`cage import official-cage --ckpt PATH --config CONFIG.yaml --out DIR`",
     "evaluate": "closed-loop evaluation in cage.sim: `cage evaluate --ckpt POLICY --task transport`",
     "curve": "closed-loop success of a run's kept checkpoints: `cage curve --run RUN --task transport`",
     "reliance": "which inputs a policy uses: `cage reliance --ckpt POLICY --shards DIR` (offline)",
@@ -81,11 +88,17 @@ def describe_main(argv: list[str]) -> int:
 def data_main(argv: list[str]) -> int:
     from jsonargparse import CLI
 
+    from cage.data.sources.lerobot import convert_lerobot
     from cage.data.sources.sim import generate
     from cage.data.sources.synthetic import write_synthetic
     from cage.evaluation.positions import demo_positions
 
-    commands = {"synthetic": write_synthetic, "generate": generate, "positions": demo_positions}
+    commands = {
+        "synthetic": write_synthetic,
+        "generate": generate,
+        "positions": demo_positions,
+        "convert": {"lerobot": convert_lerobot},
+    }
     result = CLI(commands, args=argv, as_positional=False)
     if result is not None:
         print(result)
@@ -100,6 +113,23 @@ def export_main(argv: list[str]) -> int:
 
     folder = CLI(export_checkpoint, args=argv, as_positional=False, prog="cage export")
     print(f"Exported policy: {folder}")
+    return 0
+
+
+def import_main(argv: list[str]) -> int:
+    """``cage import official-cage --ckpt PATH --config CONFIG.yaml [--backbone NAME_OR_DIR] --out DIR``."""
+    from jsonargparse import ArgumentParser
+
+    from cage.policies.official import import_official_cage
+
+    if not argv or argv[0] != "official-cage":
+        print("usage: cage import official-cage --ckpt PATH --config CONFIG.yaml [--backbone DIR] --out DIR")
+        return 0 if argv and argv[0] in ("-h", "--help") else 2
+    # A plain parser: --config is the official YAML here, not a config file of this command.
+    parser = ArgumentParser(prog="cage import official-cage", description="An official CAGE checkpoint.")
+    parser.add_function_arguments(import_official_cage)
+    folder = import_official_cage(**parser.parse_args(argv[1:]).as_dict())
+    print(f"Imported policy: {folder}")
     return 0
 
 
@@ -210,7 +240,7 @@ def study_main(argv: list[str]) -> int:
 
 # What a user's input can raise: a missing path, a bad shard or level file, an unreachable tracking
 # server, a checkpoint of another policy class. Each of cage's messages names the file and the field.
-USER_ERRORS = (OSError, ValueError, KeyError, TypeError)
+USER_ERRORS = (OSError, ValueError, KeyError, TypeError, ImportError)
 DEBUG_FLAG, DEBUG_VARIABLE = "--debug", "CAGE_DEBUG"
 
 
@@ -246,6 +276,8 @@ def _dispatch(argv: list[str], from_sys_argv: bool = False) -> int:
         return export_main(argv[1:])
     if argv and argv[0] == "evaluate":
         return evaluate_main(argv[1:])
+    if argv and argv[0] == "import":
+        return import_main(argv[1:])
     if argv and argv[0] == "curve":
         return curve_main(argv[1:])
     if argv and argv[0] == "reliance":

@@ -58,7 +58,7 @@ def test_pose10_matrix_round_trip_and_inverse():
     assert torch.allclose(invert_pose(matrix) @ matrix, torch.eye(4).expand(32, 4, 4), atol=1e-5)
 
 
-@pytest.mark.parametrize("representation", ["relative", "absolute"])
+@pytest.mark.parametrize("representation", ["relative", "absolute", "relative_normalized"])
 def test_codec_round_trip(representation):
     generator = torch.Generator().manual_seed(3)
     codec = ActionCodec(representation, LOW, HIGH, WIDTH_MAX)
@@ -119,6 +119,26 @@ def test_default_reach_is_the_box_diagonal_so_any_move_inside_the_box_stays_in_u
     across = codec.encode(torch.tensor([[[HIGH[0], LOW[1], LOW[2], 0.0, 0, 1, 0, 1, 0, 0.0]]]), reference)
     assert across[0, 0, 2] * math.dist(LOW, HIGH) == pytest.approx(HIGH[0] - LOW[0], abs=1e-6)
     assert across[..., :3].abs().max() <= 1.0
+
+
+def test_relative_normalized_is_the_official_rel():
+    """xyz scaled to [0, 1] by the box first, then ``inv(base) @ pose`` (official get_normalized_actions)."""
+    generator = torch.Generator().manual_seed(6)
+    codec = ActionCodec("relative_normalized", LOW, HIGH, WIDTH_MAX).double()
+    poses = random_poses((4, 6), generator).double()
+    base = random_poses((4,), generator).double()
+    low, high = torch.tensor(LOW, dtype=torch.float64), torch.tensor(HIGH, dtype=torch.float64)
+    unit_pose, width = pose10_to_matrix(
+        torch.cat([(poses[..., :3] - low) / (high - low), poses[..., 3:]], -1)
+    )
+    unit_base, _ = pose10_to_matrix(torch.cat([(base[..., :3] - low) / (high - low), base[..., 3:]], -1))
+    relative = invert_pose(unit_base)[:, None] @ unit_pose
+    expected = torch.cat(
+        [relative[..., :3, 3], matrix_to_rot6d(relative[..., :3, :3]), 2 * width[..., None] / WIDTH_MAX - 1],
+        -1,
+    )
+    reference, _ = pose10_to_matrix(base)
+    assert torch.allclose(codec.encode(poses, reference), expected, atol=1e-9)
 
 
 def test_codec_rejects_bad_input():

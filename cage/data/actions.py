@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Literal
+from typing import Literal, get_args
 
 import torch
 import torch.nn.functional as F
@@ -24,6 +24,9 @@ from cage.constants import ACTION_DIM
 DEFAULT_WORKSPACE_LOW = (0.0, -0.5, 0.0)
 DEFAULT_WORKSPACE_HIGH = (1.0, 0.5, 0.3)
 DEFAULT_WIDTH_MAX = 0.11
+
+Representation = Literal["relative", "absolute", "relative_normalized"]
+REPRESENTATIONS: tuple[str, ...] = get_args(Representation)
 
 
 def matrix_to_rot6d(rotation: torch.Tensor) -> torch.Tensor:
@@ -90,12 +93,15 @@ class ActionCodec(nn.Module):
       the reference's rotation (or the frame the poses are in), training chunks stay within [-1, 1], the
       range DDIM's ``clip_sample`` keeps. (The official code divides by the workspace box's extent per
       axis instead: a rotated reference turns an x offset onto an axis of smaller extent, past 1.)
+    - ``relative_normalized``: the official code's ``rel``, for policies imported from it: xyz is first
+      mapped from the box to [0, 1] per axis, for the poses and the reference alike, and the relative
+      pose is taken between those (the rotation then acts on box-scaled coordinates); no further scale.
     - rot6d is left as it is (already in [-1, 1]); width is always absolute, ``2 * w / width_max - 1``.
 
     No clipping, as in the official code: poses outside the box map outside [-1, 1].
 
     Args:
-        representation: "relative" (CAGE's default) or "absolute".
+        representation: "relative" (CAGE's default), "absolute" or "relative_normalized" (official).
         workspace_low: lower corner (x, y, z) of the workspace box in metres.
         workspace_high: upper corner (x, y, z) of the workspace box in metres.
         width_max: gripper width in metres that maps to +1.
@@ -105,15 +111,15 @@ class ActionCodec(nn.Module):
 
     def __init__(
         self,
-        representation: Literal["relative", "absolute"] = "relative",
+        representation: Representation = "relative",
         workspace_low: Sequence[float] = DEFAULT_WORKSPACE_LOW,
         workspace_high: Sequence[float] = DEFAULT_WORKSPACE_HIGH,
         width_max: float = DEFAULT_WIDTH_MAX,
         reach: float | None = None,
     ) -> None:
         super().__init__()
-        if representation not in ("relative", "absolute"):
-            raise ValueError(f"unknown {representation=}; expected 'relative' or 'absolute'")
+        if representation not in REPRESENTATIONS:
+            raise ValueError(f"unknown {representation=}; expected one of {REPRESENTATIONS}")
         self.representation = representation
         self.register_buffer("workspace_low", torch.zeros(3))
         self.register_buffer("workspace_high", torch.ones(3))
@@ -157,17 +163,31 @@ class ActionCodec(nn.Module):
         }
 
     def _scale(self) -> torch.Tensor:
-        """Normalized units per metre of xyz, per axis: box -> [-1, 1] absolute, reach -> 1 relative."""
+        """Normalized units per metre of xyz, per axis: box -> [-1, 1] absolute, reach -> 1 relative,
+        box -> [0, 1] before the relative transform for relative_normalized."""
         if self.representation == "absolute":
             return 2.0 / (self.workspace_high - self.workspace_low)
+        if self.representation == "relative_normalized":
+            return 1.0 / (self.workspace_high - self.workspace_low)
         return (1.0 / self.reach).expand(3)
+
+    def _to_unit_box(self, pose: torch.Tensor) -> torch.Tensor:
+        """Homogeneous poses (..., 4, 4) with xyz mapped from the box to [0, 1] (relative_normalized)."""
+        pose = pose.clone()
+        pose[..., :3, 3] = (pose[..., :3, 3] - self.workspace_low) * self._scale()
+        return pose
+
+    @property
+    def is_relative(self) -> bool:
+        """Whether poses are encoded relative to a reference (which encode and decode then need)."""
+        return self.representation != "absolute"
 
     def encode(self, pose10: torch.Tensor, reference: torch.Tensor | None = None) -> torch.Tensor:
         """Robot-frame poses -> normalized.
 
         Args:
             pose10: (..., T, 10) absolute poses.
-            reference: (..., 4, 4) the TCP pose at the last observation; needed for "relative".
+            reference: (..., 4, 4) the TCP pose at the last observation; needed by the relative ones.
 
         Returns:
             (..., T, 10) normalized poses.
@@ -178,8 +198,13 @@ class ActionCodec(nn.Module):
         if self.representation == "absolute":
             xyz = (pose[..., :3, 3] - self.workspace_low) * self._scale() - 1.0
             return torch.cat([xyz, matrix_to_rot6d(pose[..., :3, :3]), width[..., None]], dim=-1)
-        relative = invert_pose(_require(reference))[..., None, :, :] @ pose  # (..., T, 4, 4)
-        xyz = relative[..., :3, 3] * self._scale()
+        reference = _require(reference)
+        if self.representation == "relative_normalized":
+            pose, reference = self._to_unit_box(pose), self._to_unit_box(reference)
+        relative = invert_pose(reference)[..., None, :, :] @ pose  # (..., T, 4, 4)
+        xyz = relative[..., :3, 3]
+        if self.representation == "relative":
+            xyz = xyz * self._scale()
         return torch.cat([xyz, matrix_to_rot6d(relative[..., :3, :3]), width[..., None]], dim=-1)
 
     def decode(self, normalized: torch.Tensor, reference: torch.Tensor | None = None) -> torch.Tensor:
@@ -187,7 +212,7 @@ class ActionCodec(nn.Module):
 
         Args:
             normalized: (..., T, 10) as produced by `encode` or sampled by a policy.
-            reference: (..., 4, 4) the TCP pose at the last observation; needed for "relative".
+            reference: (..., 4, 4) the TCP pose at the last observation; needed by the relative ones.
 
         Returns:
             (..., T, 10) absolute poses, with a re-orthonormalized rot6d.
@@ -198,10 +223,16 @@ class ActionCodec(nn.Module):
             xyz = (normalized[..., :3] + 1.0) / self._scale() + self.workspace_low
             rotation = rot6d_to_matrix(normalized[..., 3:9])
             return torch.cat([xyz, matrix_to_rot6d(rotation), width[..., None]], dim=-1)
-        relative, _ = pose10_to_matrix(
-            torch.cat([normalized[..., :3] / self._scale(), normalized[..., 3:9], width[..., None]], -1)
-        )
-        pose = _require(reference)[..., None, :, :] @ relative
+        reference = _require(reference)
+        xyz = normalized[..., :3]
+        if self.representation == "relative":
+            xyz = xyz / self._scale()
+        else:
+            reference = self._to_unit_box(reference)
+        relative, _ = pose10_to_matrix(torch.cat([xyz, normalized[..., 3:9], width[..., None]], -1))
+        pose = reference[..., None, :, :] @ relative
+        if self.representation == "relative_normalized":
+            pose[..., :3, 3] = pose[..., :3, 3] / self._scale() + self.workspace_low
         return matrix_to_pose10(pose, width)
 
     def extra_repr(self) -> str:

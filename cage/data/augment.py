@@ -10,11 +10,14 @@ augmentation depends only on its seed, not on which rank or worker produced it.
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
+from typing import Literal
 
 import numpy as np
 import torch
 from torchvision.transforms import v2
 from torchvision.transforms.v2 import functional as F
+
+FrameResize = Literal["square_first", "shorter_side"]
 
 
 def _to_chw(frames: np.ndarray | torch.Tensor) -> torch.Tensor:
@@ -73,7 +76,12 @@ def preprocess_frames(frames: np.ndarray | torch.Tensor, resize_size: int) -> to
     return preprocess_chw(_to_chw(frames), resize_size)
 
 
-def eval_transform(frames: np.ndarray | torch.Tensor, image_size: int, resize_size: int) -> torch.Tensor:
+def eval_transform(
+    frames: np.ndarray | torch.Tensor,
+    image_size: int,
+    resize_size: int,
+    frame_resize: FrameResize = "square_first",
+) -> torch.Tensor:
     """What a policy sees outside training: preprocess, then the central ``image_size`` crop.
 
     Used for validation batches and at inference, so that both see exactly the training geometry.
@@ -82,10 +90,16 @@ def eval_transform(frames: np.ndarray | torch.Tensor, image_size: int, resize_si
         frames: uint8 (N, H, W, 3) RGB, numpy or tensor.
         image_size: S, the encoder's input side.
         resize_size: R >= S.
+        frame_resize: "square_first" (`preprocess_frames`, the training geometry) or "shorter_side": the
+            shorter side resized to R and the S crop taken from the whole frame, as the official CAGE
+            inference does (``Resize(256)``, ``CenterCrop(224)``). The same region of a non-square frame,
+            interpolated from another grid.
 
     Returns:
         uint8 (N, 3, S, S).
     """
+    if frame_resize == "shorter_side":
+        return center_crop(F.resize(_to_chw(frames), resize_size, antialias=True), image_size)
     return center_crop(preprocess_frames(frames, resize_size), image_size)
 
 

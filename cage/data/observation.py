@@ -39,7 +39,7 @@ def observation_batch(obs: dict[str, Any], spec: DataSpec, device: torch.device 
     for camera in spec.cameras:
         frames = torch.as_tensor(obs[IMAGES][camera])  # (B, T_o, H, W, 3)
         b, t = frames.shape[:2]
-        crops = eval_transform(frames.flatten(0, 1), spec.image_size, spec.resize_size)
+        crops = eval_transform(frames.flatten(0, 1), spec.image_size, spec.resize_size, spec.frame_resize)
         images[camera] = crops.reshape(b, t, *crops.shape[1:]).to(device)  # (B, T_o, 3, S, S)
     batch: dict[str, Any] = {IMAGES: images}
     for key in (DEPTH, INTRINSICS) if spec.depth_cameras else ():

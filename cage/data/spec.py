@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import get_args
+
+from cage.data.actions import REPRESENTATIONS, Representation
+from cage.data.augment import FrameResize
 
 
 @dataclass(frozen=True)
@@ -17,13 +20,17 @@ class DataSpec:
         image_size: side of the square crop fed to the encoder.
         resize_size: frames are centre-cropped to a square and resized to this side before cropping
             ``image_size`` (CAGE: 256 -> 224, i.e. 224 / 0.875).
-        action_representation: "relative" to the TCP pose at the last observation, or "absolute".
+        action_representation: "relative" to the TCP pose at the last observation, "absolute", or
+            "relative_normalized" (the official code's, for imported policies: `ActionCodec`).
         depth_cameras: cameras whose depth (with intrinsics / extrinsics) the policy needs.
         proprio: whether the policy reads proprioception (the data always serves it: the relative
             representation and the reference pose are computed from it).
         action_frame: None for poses (proprio, actions, reference pose) in the robot base frame, or the
             name of a fixed camera: poses are then served in that camera's frame, through each episode's
             camera-to-base extrinsics (RISE's absolute actions in the camera frame).
+        frame_resize: how raw frames of any aspect become the ``image_size`` crop at inference
+            (`eval_transform`): "square_first", the training geometry, or "shorter_side", the official
+            CAGE inference's (for imported checkpoints).
     """
 
     cameras: tuple[str, ...]
@@ -31,10 +38,11 @@ class DataSpec:
     action_horizon: int
     image_size: int = 224
     resize_size: int = 256
-    action_representation: Literal["relative", "absolute"] = "relative"
+    action_representation: Representation = "relative"
     depth_cameras: tuple[str, ...] = ()
     proprio: bool = True
     action_frame: str | None = None
+    frame_resize: FrameResize = "square_first"
 
     def __post_init__(self) -> None:
         if not self.cameras:
@@ -43,7 +51,9 @@ class DataSpec:
             raise ValueError(f"horizons must be >= 1, got {self.obs_horizon=} {self.action_horizon=}")
         if self.resize_size < self.image_size:
             raise ValueError(f"resize_size must be >= image_size, got {self.resize_size=} {self.image_size=}")
-        if self.action_representation not in ("relative", "absolute"):
-            raise ValueError(f"unknown {self.action_representation=}; expected 'relative' or 'absolute'")
+        if self.action_representation not in REPRESENTATIONS:
+            raise ValueError(f"unknown {self.action_representation=}; expected one of {REPRESENTATIONS}")
+        if self.frame_resize not in get_args(FrameResize):
+            raise ValueError(f"unknown {self.frame_resize=}; expected one of {get_args(FrameResize)}")
         if self.action_frame is not None and not (isinstance(self.action_frame, str) and self.action_frame):
             raise ValueError(f"action_frame must be None or a camera name, got {self.action_frame=}")

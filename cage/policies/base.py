@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import lightning.pytorch as pl
 import torch
@@ -22,7 +22,8 @@ from torch import nn
 from torchmetrics import MeanMetric
 
 from cage import constants as K
-from cage.data.actions import ActionCodec, change_frame, invert_pose, pose10_to_matrix
+from cage.data.actions import ActionCodec, Representation, change_frame, invert_pose, pose10_to_matrix
+from cage.data.augment import FrameResize
 from cage.data.observation import camera_extrinsics, observation_batch
 from cage.data.spec import DataSpec
 from cage.policies.folder import jsonable_config, load_policy, save_policy
@@ -38,9 +39,12 @@ class DiffusionPolicy(pl.LightningModule):
         cameras: cameras the policy observes, in encoding order.
         obs_horizon: T_o, observation steps per prediction.
         action_horizon: T_a, predicted action steps.
-        action_representation: "relative" to the last observed TCP pose, or "absolute".
+        action_representation: "relative" to the last observed TCP pose, "absolute", or
+            "relative_normalized" (the official code's, for imported checkpoints: `ActionCodec`).
         image_size: side of the square image crop the encoder sees.
         resize_size: side frames are resized to before cropping (256 for a 224 crop).
+        frame_resize: how `predict_action` turns raw frames into the crop: "square_first" (as in
+            training) or "shorter_side" (the official CAGE inference; for imported checkpoints).
         num_train_timesteps: diffusion steps in training (official CAGE: 100).
         num_inference_steps: DDIM steps when sampling actions (official CAGE evaluation: 16).
         beta_schedule: diffusers beta schedule (official: "squaredcos_cap_v2").
@@ -56,9 +60,10 @@ class DiffusionPolicy(pl.LightningModule):
         cameras: Sequence[str] = ("fixed", "in_hand"),
         obs_horizon: int = 4,
         action_horizon: int = 20,
-        action_representation: Literal["relative", "absolute"] = "relative",
+        action_representation: Representation = "relative",
         image_size: int = 224,
         resize_size: int = 256,
+        frame_resize: FrameResize = "square_first",
         num_train_timesteps: int = 100,
         num_inference_steps: int = 16,
         beta_schedule: str = "squaredcos_cap_v2",
@@ -78,6 +83,7 @@ class DiffusionPolicy(pl.LightningModule):
         self.action_horizon = action_horizon
         self.image_size = image_size
         self.resize_size = resize_size
+        self.frame_resize = frame_resize
         self.num_inference_steps = num_inference_steps
         self.lr, self.weight_decay, self.betas = lr, weight_decay, tuple(betas)
         self.warmup_steps, self.encoder_lr_ratio = warmup_steps, encoder_lr_ratio
@@ -114,6 +120,7 @@ class DiffusionPolicy(pl.LightningModule):
             image_size=self.image_size,
             resize_size=self.resize_size,
             action_representation=self.action_codec.representation,
+            frame_resize=self.frame_resize,
         )
 
     def encode_observations(self, batch: dict[str, Any]) -> torch.Tensor:
@@ -163,16 +170,34 @@ class DiffusionPolicy(pl.LightningModule):
         return F.mse_loss(self.predict_noise(noisy_actions, timesteps, cond, batch), noise)
 
     @torch.no_grad()
-    def sample_actions(self, batch: dict[str, Any], num_inference_steps: int | None = None) -> torch.Tensor:
-        """DDIM sampling of normalized actions (B, T_a, 10) given an observation batch."""
+    def sample_actions(
+        self,
+        batch: dict[str, Any],
+        num_inference_steps: int | None = None,
+        noise: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """DDIM sampling of normalized actions (B, T_a, 10) given an observation batch.
+
+        Args:
+            batch: the observations the policy reads.
+            num_inference_steps: DDIM steps (default: the policy's ``num_inference_steps``).
+            noise: (B, T_a, 10) the initial sample; None draws it (given: reproducible predictions).
+        """
         cond = self.encode_observations(batch)
         batch_size = cond.shape[0]
+        shape = (batch_size, self.action_horizon, K.ACTION_DIM)
+        if noise is not None and tuple(noise.shape) != shape:
+            raise ValueError(f"noise must have shape {shape} (B, T_a, 10), got {tuple(noise.shape)}")
         scheduler = self.sampling_scheduler
         steps = num_inference_steps or self.num_inference_steps
         if scheduler.num_inference_steps != steps:
             scheduler.set_timesteps(steps)
         # The sample stays float32 under bf16 autocast: DDIM updates are small differences.
-        actions = torch.randn(batch_size, self.action_horizon, K.ACTION_DIM, device=cond.device)
+        if noise is None:
+            actions = torch.randn(shape, device=cond.device)
+        else:
+            actions = noise.to(device=cond.device, dtype=torch.float32)
+        actions = actions * scheduler.init_noise_sigma
         for t in scheduler.timesteps:
             timesteps = torch.full((batch_size,), int(t), device=cond.device, dtype=torch.long)
             noise = self.predict_noise(actions, timesteps, cond, batch).float()
@@ -180,7 +205,7 @@ class DiffusionPolicy(pl.LightningModule):
         return actions
 
     @torch.no_grad()
-    def predict_action(self, obs: dict[str, Any]) -> torch.Tensor:
+    def predict_action(self, obs: dict[str, Any], noise: torch.Tensor | None = None) -> torch.Tensor:
         """Observations straight from the robot -> an action chunk in the robot frame.
 
         Args:
@@ -191,6 +216,7 @@ class DiffusionPolicy(pl.LightningModule):
                 ``data_spec.depth_cameras``: ``DEPTH`` camera -> (B, T_o, H, W) metres at full resolution
                 and ``INTRINSICS`` camera -> (B, 3, 3); optionally ``EXTRINSICS`` camera -> (B, 4, 4)
                 camera-to-base, which overrides the training data's calibration of ``data_spec.action_frame``.
+            noise: (B, T_a, 10) DDIM's initial sample (`sample_actions`); None draws it.
 
         Returns:
             (B, T_a, 10) absolute target poses (xyz, rot6d, width) in the robot frame.
@@ -205,9 +231,9 @@ class DiffusionPolicy(pl.LightningModule):
                 proprio = change_frame(invert_pose(camera_to_base), proprio)
             reference, _ = pose10_to_matrix(proprio[:, -1])
             batch[K.PROPRIO] = self.action_codec.encode(proprio, reference)
-        elif spec.proprio or self.action_codec.representation == "relative":
+        elif spec.proprio or self.action_codec.is_relative:
             raise KeyError("predict_action: observation lacks 'proprio' (the TCP poses this policy needs)")
-        actions = self.action_codec.decode(self.sample_actions(batch).float(), reference)
+        actions = self.action_codec.decode(self.sample_actions(batch, noise=noise).float(), reference)
         return actions if camera_to_base is None else change_frame(camera_to_base, actions)
 
     def _camera_to_base(self, source: dict[str, Any]) -> torch.Tensor | None:

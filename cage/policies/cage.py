@@ -29,6 +29,8 @@ import torch
 from torch import nn
 
 from cage import constants as K
+from cage.data.actions import Representation
+from cage.data.augment import FrameResize
 from cage.data.spec import DataSpec
 from cage.nn import (
     AttnUnet1D,
@@ -56,9 +58,12 @@ class CAGE(DiffusionPolicy):
         cameras: cameras in encoding order (official: fixed, then in-hand).
         obs_horizon: T_o; also the number of perceiver latents.
         action_horizon: T_a.
-        action_representation: "relative" (paper) or "absolute".
+        action_representation: "relative" (paper), "absolute", or "relative_normalized" (the official
+            code's own scaling, for checkpoints imported from it: `cage.policies.official`).
         image_size: encoder input side (224: 256 patch tokens with patch 14).
         resize_size: frames are resized to this before the crop (256).
+        frame_resize: how `predict_action` crops and resizes raw frames ("square_first", as training;
+            "shorter_side", as the official inference, for imported checkpoints).
         encoder: image encoder box: "dinov2" (paper), "resnet" (ablation "- DINOv2") or "cnn" (a small
             keypoint CNN, `ConvNetEncoder`: the CPU stand-in for a pretrained DINOv2).
         compressor: token compression box: "causal_perceiver" (paper) or "average" (ablation
@@ -93,9 +98,10 @@ class CAGE(DiffusionPolicy):
         cameras: Sequence[str] = ("fixed", "in_hand"),
         obs_horizon: int = 4,
         action_horizon: int = 20,
-        action_representation: Literal["relative", "absolute"] = "relative",
+        action_representation: Representation = "relative",
         image_size: int = 224,
         resize_size: int = 256,
+        frame_resize: FrameResize = "square_first",
         encoder: Encoder = "dinov2",
         compressor: Compressor = "causal_perceiver",
         denoiser: Denoiser = "attn_unet",
@@ -126,6 +132,7 @@ class CAGE(DiffusionPolicy):
             action_representation=action_representation,
             image_size=image_size,
             resize_size=resize_size,
+            frame_resize=frame_resize,
             **kwargs,
         )
         self.save_hyperparameters(logger=False)  # TrackedConfig logs them, prefixed (model/init_args/lr)

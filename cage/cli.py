@@ -3,7 +3,7 @@
 - ``cage fit | validate | test | predict --config A.yaml [--config B.yaml ...]``: LightningCLI over
   any `DiffusionPolicy` and the shared `DemoDataModule`; several configs compose, later wins.
 - ``cage describe --config ... [--json]``: parameter counts of the configured policy, built on the
-  meta device (nothing downloaded, nothing loaded).
+  meta device (nothing downloaded, nothing loaded); ``--policy FOLDER``: of a policy folder's.
 - ``cage data synthetic --out DIR --episodes N``: a small synthetic shard set.
 - ``cage data generate --task transport --episodes 50 --out DIR [--workers 2]``: scripted expert
   demonstrations in the simulator's training scene (`cage.data.sources.sim`).
@@ -65,17 +65,21 @@ def describe_main(argv: list[str]) -> int:
     args = [a for a in argv if a != "--json"]
     if not args or args[0] in ("-h", "--help"):
         print(
-            "usage: cage describe --config CONFIG [--config CONFIG ...] [--model.init_args.X V ...] [--json]"
+            "usage: cage describe --config CONFIG [--config CONFIG ...] [--model.init_args.X V ...] "
+            "[--json]\n       cage describe --policy FOLDER [--json]   (a policy folder)"
         )
         return 0
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message="LightningCLI's args parameter")
-        cli = MetaCLI(args=args, run=False, seed_everything_default=False)
-    report = describe(cli.model)
+    if args[0] == "--policy" and len(args) == 2:
+        model = _policy_on_meta(Path(args[1]))
+    else:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message="LightningCLI's args parameter")
+            model = MetaCLI(args=args, run=False, seed_everything_default=False).model
+    report = describe(model)
     if as_json:
         print(json.dumps(report, indent=2))
         return 0
-    policy = type(cli.model).__name__
+    policy = type(model).__name__
     width = max(len(n) for n in report["components"]) + 2
     print(f"{policy}: parameters per component")
     print(f"{'component':<{width}}{'trainable':>15}{'total':>15}")
@@ -83,6 +87,24 @@ def describe_main(argv: list[str]) -> int:
         print(f"{name:<{width}}{counts['trainable']:>15,}{counts['total']:>15,}")
     print(f"{'all':<{width}}{report['trainable']:>15,}{report['total']:>15,}")
     return 0
+
+
+def _policy_on_meta(folder: Path):
+    """A policy folder's model built from its config.json on the meta device (no weights read)."""
+    import torch
+
+    from cage.policies import DiffusionPolicy
+    from cage.policies.folder import CONFIG_NAME, policy_class
+
+    config_path = folder / CONFIG_NAME
+    if not config_path.is_file():
+        raise FileNotFoundError(f"{config_path}: not a cage policy folder (no {CONFIG_NAME})")
+    config = json.loads(config_path.read_text())
+    cls = policy_class(config["class_path"], DiffusionPolicy)
+    if cls is None:
+        raise TypeError(f"{config_path}: class_path {config['class_path']!r} is not a DiffusionPolicy")
+    with torch.device("meta"):
+        return cls(**config["init_args"])
 
 
 def data_main(argv: list[str]) -> int:

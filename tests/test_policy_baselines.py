@@ -113,7 +113,7 @@ def test_rise_lite_predicts_robot_frame_poses(monkeypatch: pytest.MonkeyPatch) -
     in_camera = torch.eye(4)
     in_camera[:3, :3], in_camera[:3, 3] = rotation, torch.tensor([0.1, -0.05, 0.7])
     pose = matrix_to_pose10(in_camera, torch.tensor(0.04)).expand(1, 20, 10)
-    monkeypatch.setattr(policy, "sample_actions", lambda batch: policy.action_codec.encode(pose))
+    monkeypatch.setattr(policy, "sample_actions", lambda batch, noise=None: policy.action_codec.encode(pose))
     predicted = policy.predict_action(obs)  # no proprio needed: absolute actions, none read
     torch.testing.assert_close(predicted, change_frame(camera_to_base, pose), atol=1e-5, rtol=0)
     # A fresh calibration in the observation wins over the training data's.

@@ -94,13 +94,20 @@ def test_both_formats_and_model_bin_give_the_same_weights(tmp_path: Path) -> Non
     assert normalizer["width_max"] == pytest.approx(0.11)
 
 
-def test_cli_imports_and_refuses_to_overwrite(tmp_path: Path, capsys) -> None:
+def test_cli_imports_describes_and_refuses_to_overwrite(tmp_path: Path, capsys) -> None:
     args = ["import", "official-cage", "--ckpt", str(CHECKPOINTS["unmerged"]), "--config"]
     args += [str(FIXTURE / "config.yaml"), "--backbone", str(BACKBONE), "--out", str(tmp_path / "p")]
     assert main(args) == 0
     assert (tmp_path / "p" / "model.safetensors").is_file()
+    capsys.readouterr()
+    assert main(["describe", "--policy", str(tmp_path / "p"), "--json"]) == 0
+    official_counts = json.loads((FIXTURE / "counts.json").read_text())
+    assert json.loads(capsys.readouterr().out)["trainable"] == official_counts["trainable"] == 393_946
     assert main(args) == 2
     assert "exists; pass --overwrite true" in capsys.readouterr().err
+    args[args.index(str(BACKBONE))] = "vits14"  # random weights cannot stand in for an unmerged base
+    assert main([*args[:-1], str(tmp_path / "q")]) == 2
+    assert "an unmerged checkpoint has no DINOv2 base" in capsys.readouterr().err
 
 
 def write_checkpoint(tmp_path: Path, change) -> Path:

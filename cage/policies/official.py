@@ -219,7 +219,8 @@ def import_official_cage(
         out: the policy folder to write (written atomically; an existing one is an error).
         backbone: the frozen DINOv2 base: a Hugging Face name or local folder. Default: where the
             official code reads it, ``./weights/<model.image_encoder.name>``. The folder refers to it
-            (a local folder by its absolute path) and does not copy it.
+            (a local folder by its absolute path) and does not copy it. For a full state dict, which
+            holds the base, a size name ("vitl14") takes the checkpoint's base and saves it in the folder.
         overwrite: replace an existing ``out``.
 
     Returns:
@@ -265,6 +266,11 @@ def import_official_cage(
         mapped, base = map_state_dict(official_state_dict(ckpt), arguments["cameras"], str(ckpt))
         source = str(ckpt)
     policy = CAGE(**arguments)
+    if not policy.encoder.pretrained and not base:
+        raise OfficialCheckpointError(
+            f"{source}: an unmerged checkpoint has no DINOv2 base, and --backbone {backbone!r} builds random "
+            "weights; pass the pretrained base (a Hugging Face name or local folder)"
+        )
     policy.action_codec.set_bounds(OFFICIAL_WORKSPACE_LOW, OFFICIAL_WORKSPACE_HIGH, OFFICIAL_WIDTH_MAX)
     _load(policy, mapped, base, source)
     provenance = {"ckpt": str(ckpt.resolve()), "config": str(config_path.resolve()), "backbone": backbone}
@@ -286,12 +292,17 @@ def _load(policy: CAGE, mapped: dict[str, torch.Tensor], base: dict[str, torch.T
                 f"{source}: {name} has shape {tuple(value.shape)} in the checkpoint, "
                 f"{tuple(own[name].shape)} in the configured CAGE"
             )
-    for name, value in base.items():  # the checkpoint's copy of the frozen base must be --backbone's
-        if not torch.equal(value.to(own[name].dtype), own[name]):
-            raise OfficialCheckpointError(
-                f"{source}: the checkpoint's DINOv2 base differs from the --backbone's at {name}"
-            )
+    if policy.encoder.pretrained:  # referenced by the folder, not copied: it must be the checkpoint's
+        for name, value in base.items():
+            if not torch.equal(value.to(own[name].dtype), own[name]):
+                raise OfficialCheckpointError(
+                    f"{source}: the checkpoint's DINOv2 base differs from the --backbone's at {name}"
+                )
+    else:  # a size name ("vitl14"): the checkpoint's own base, saved with the folder
+        mapped = {**base, **mapped}
     needed = {n for n, p in policy.named_parameters() if p.requires_grad}
+    if not policy.encoder.pretrained:
+        needed |= set(base) | {n for n in own if n.startswith(BACKBONE_PREFIX) and "lora_" not in n}
     missing = sorted(needed - set(mapped))
     if missing:
         raise OfficialCheckpointError(f"{source}: no tensor for {len(missing)} weights, e.g. {missing[:3]}")

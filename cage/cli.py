@@ -94,17 +94,10 @@ def _policy_on_meta(folder: Path):
     import torch
 
     from cage.policies import DiffusionPolicy
-    from cage.policies.folder import CONFIG_NAME, policy_class
+    from cage.policies.folder import build_policy
 
-    config_path = folder / CONFIG_NAME
-    if not config_path.is_file():
-        raise FileNotFoundError(f"{config_path}: not a cage policy folder (no {CONFIG_NAME})")
-    config = json.loads(config_path.read_text())
-    cls = policy_class(config["class_path"], DiffusionPolicy)
-    if cls is None:
-        raise TypeError(f"{config_path}: class_path {config['class_path']!r} is not a DiffusionPolicy")
     with torch.device("meta"):
-        return cls(**config["init_args"])
+        return build_policy(folder, DiffusionPolicy)
 
 
 def data_main(argv: list[str]) -> int:

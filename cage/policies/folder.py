@@ -54,14 +54,7 @@ def load_policy(
 ) -> DiffusionPolicy:
     """Rebuild the policy of a folder; its class must be ``base`` or a subclass (see `from_pretrained`)."""
     folder = Path(folder)
-    config_path = folder / CONFIG_NAME
-    if not config_path.is_file():
-        raise FileNotFoundError(f"{config_path}: not a cage policy folder (no {CONFIG_NAME})")
-    config = json.loads(config_path.read_text())
-    policy_cls = policy_class(config["class_path"], base)
-    if policy_cls is None:
-        raise TypeError(f"{config_path}: class_path {config['class_path']!r} is not a {base.__name__}")
-    policy = policy_cls(**config["init_args"])
+    policy = build_policy(folder, base)
     state = load_file(str(folder / WEIGHTS_NAME), device=str(map_location))
     missing, unexpected = policy.load_state_dict(state, strict=False)
     missing = set(missing) - policy.referenced_state_keys()
@@ -75,7 +68,7 @@ def load_policy(
         )
     if missing or unexpected:
         raise KeyError(
-            f"{folder / WEIGHTS_NAME}: weights do not match {config['class_path']}: "
+            f"{folder / WEIGHTS_NAME}: weights do not match {type(policy).__qualname__}: "
             f"missing {sorted(missing)[:5]}, unexpected {sorted(unexpected)[:5]}"
         )
     _check_normalizer(folder / NORMALIZER_NAME, policy.action_codec.bounds())
@@ -87,6 +80,19 @@ def load_policy(
         policy.eval()
         policy.prepare_for_inference()
     return policy
+
+
+def build_policy(folder: str | Path, base: type[DiffusionPolicy]) -> DiffusionPolicy:
+    """The policy a folder's config.json describes, with fresh weights (build it under
+    ``torch.device("meta")`` to count parameters without reading anything)."""
+    config_path = Path(folder) / CONFIG_NAME
+    if not config_path.is_file():
+        raise FileNotFoundError(f"{config_path}: not a cage policy folder (no {CONFIG_NAME})")
+    config = json.loads(config_path.read_text())
+    policy_cls = policy_class(config["class_path"], base)
+    if policy_cls is None:
+        raise TypeError(f"{config_path}: class_path {config['class_path']!r} is not a {base.__name__}")
+    return policy_cls(**config["init_args"])
 
 
 def policy_class(class_path: str, base: type[DiffusionPolicy]) -> type[DiffusionPolicy] | None:

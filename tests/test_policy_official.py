@@ -94,6 +94,31 @@ def test_both_formats_and_model_bin_give_the_same_weights(tmp_path: Path) -> Non
     assert normalizer["width_max"] == pytest.approx(0.11)
 
 
+def test_transformers_4_names_of_dinov2_import_alike(tmp_path: Path) -> None:
+    """Official checkpoints written under transformers 4.x name DINOv2's attention query/key/value/dense."""
+    renames = {
+        ".attention.q_proj.": ".attention.attention.query.",
+        ".attention.k_proj.": ".attention.attention.key.",
+    }
+    renames |= {
+        ".attention.v_proj.": ".attention.attention.value.",
+        ".attention.o_proj.": ".attention.output.dense.",
+    }
+    old = {}
+    for key, value in load_file(str(CHECKPOINTS["full"])).items():
+        for new_name, old_name in renames.items():
+            key = key.replace(new_name, old_name)
+        old[key] = value
+    assert any(".attention.attention.query." in key for key in old)
+    save_file(old, str(tmp_path / "model.safetensors"))
+    config, backbone = FIXTURE / "config.yaml", str(BACKBONE)
+    folders = [import_official_cage(path, config, tmp_path / name, backbone) for name, path in
+               (("old", tmp_path / "model.safetensors"), ("new", CHECKPOINTS["full"]))]  # fmt: skip
+    old_state, new_state = (DiffusionPolicy.from_pretrained(f, inference=False).state_dict() for f in folders)
+    assert old_state.keys() == new_state.keys()
+    assert all(torch.equal(old_state[k], new_state[k]) for k in new_state)
+
+
 def test_cli_imports_describes_and_refuses_to_overwrite(tmp_path: Path, capsys) -> None:
     args = ["import", "official-cage", "--ckpt", str(CHECKPOINTS["unmerged"]), "--config"]
     args += [str(FIXTURE / "config.yaml"), "--backbone", str(BACKBONE), "--out", str(tmp_path / "p")]

@@ -65,6 +65,14 @@ _ENCODER = re.compile(r"^obs_encoders\.(?P<camera>\w+?)_obs\.(?P<rest>.+)$")
 _LORA = re.compile(r"\.(lora_[AB])\.(?:default\.)?weight$")
 BACKBONE_PREFIX = "encoder.backbone.base_model.model."
 IMPORT_RECORD = "imported_from.json"  # in the policy folder: what it was imported from
+# DINOv2's attention as transformers 4.x and 5.x name it: the official code ran 4.33, this project may run
+# either, so a name is taken in whichever form the installed transformers builds.
+_DINOV2_ATTENTION_NAMES = (
+    (".attention.attention.query.", ".attention.q_proj."),
+    (".attention.attention.key.", ".attention.k_proj."),
+    (".attention.attention.value.", ".attention.v_proj."),
+    (".attention.output.dense.", ".attention.o_proj."),
+)
 
 
 class OfficialCheckpointError(ValueError):
@@ -280,6 +288,8 @@ def import_official_cage(
 def _load(policy: CAGE, mapped: dict[str, torch.Tensor], base: dict[str, torch.Tensor], source: str) -> None:
     """Copy the mapped tensors in; every tensor must land, every trainable one must be given."""
     own = policy.state_dict()
+    mapped = {_as_installed(name, own): value for name, value in mapped.items()}
+    base = {_as_installed(name, own): value for name, value in base.items()}
     unknown = sorted(set(mapped) - set(own))
     if unknown:
         raise OfficialCheckpointError(
@@ -307,6 +317,17 @@ def _load(policy: CAGE, mapped: dict[str, torch.Tensor], base: dict[str, torch.T
     if missing:
         raise OfficialCheckpointError(f"{source}: no tensor for {len(missing)} weights, e.g. {missing[:3]}")
     policy.load_state_dict({**own, **mapped})
+
+
+def _as_installed(name: str, own: Mapping[str, Any]) -> str:
+    """A DINOv2 tensor name in the installed transformers' naming (4.x or 5.x), where the other is given."""
+    if name in own or not name.startswith(BACKBONE_PREFIX):
+        return name
+    for old, new in _DINOV2_ATTENTION_NAMES:
+        for given, installed in ((old, new), (new, old)):
+            if given in name and (candidate := name.replace(given, installed)) in own:
+                return candidate
+    return name
 
 
 def _rename(key: str) -> str:

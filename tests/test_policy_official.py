@@ -68,6 +68,8 @@ def test_imported_checkpoint_predicts_the_official_actions(form: str, golden, tm
     actions = policy.predict_action(obs, noise=torch.from_numpy(golden["noise"]))
     assert actions.shape == (1, 20, 10)
     np.testing.assert_allclose(actions[0].numpy(), golden["actions"], atol=1e-4)
+    with pytest.raises(ValueError, match=r"noise must have shape \(1, 20, 10\)"):
+        policy.predict_action(obs, noise=torch.zeros(1, 16, 10))
     # Other noise, other actions: the comparison above is not met by any output.
     other = policy.predict_action(obs, noise=torch.from_numpy(golden["noise"]).flip(1))
     assert (other[0] - torch.from_numpy(golden["actions"])).abs().max() > 1e-2

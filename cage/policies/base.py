@@ -200,8 +200,8 @@ class DiffusionPolicy(pl.LightningModule):
         actions = actions * scheduler.init_noise_sigma
         for t in scheduler.timesteps:
             timesteps = torch.full((batch_size,), int(t), device=cond.device, dtype=torch.long)
-            noise = self.predict_noise(actions, timesteps, cond, batch).float()
-            actions = scheduler.step(noise, t, actions).prev_sample
+            predicted = self.predict_noise(actions, timesteps, cond, batch).float()
+            actions = scheduler.step(predicted, t, actions).prev_sample
         return actions
 
     @torch.no_grad()

@@ -1,12 +1,14 @@
 """`cage import official-cage`: checkpoints of the official CAGE code predict the official actions.
 
 The fixture (tests/fixtures/official-cage-tiny, its README says how it was made) is a tiny CAGE built and
-run by the official code: its checkpoint in both formats, its DINOv2 base, and one observation with the
+run by the official code: its unmerged checkpoint (the full one is rebuilt from it and checked
+against the official file's per-tensor SHA-256), its DINOv2 base, and one observation with the
 official inference's intermediate values and actions.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 
@@ -31,7 +33,44 @@ from cage.policies.official import (
 FIXTURE = Path(__file__).parent / "fixtures" / "official-cage-tiny"
 FULL_SIZE_NAMES = Path(__file__).parent / "fixtures" / "official-cage-state-dict.json"
 BACKBONE = FIXTURE / "weights" / "dinov2-tiny"
-CHECKPOINTS = {"full": FIXTURE / "model.safetensors", "unmerged": FIXTURE / "unmerged_ckpt"}
+FORMS = ("full", "unmerged")
+# The official base names DINOv2's attention as transformers 4.x saved it; peft wraps q/k/v as base_layer.
+BASE_NAMES = {
+    ".attention.attention.query.": ".attention.q_proj.base_layer.",
+    ".attention.attention.key.": ".attention.k_proj.base_layer.",
+    ".attention.attention.value.": ".attention.v_proj.base_layer.",
+    ".attention.output.dense.": ".attention.o_proj.",
+}
+
+
+def official_full_state_dict() -> dict[str, torch.Tensor]:
+    """The official full ``model.safetensors``, rebuilt from the unmerged checkpoint, its adapters and the
+    base, and checked tensor by tensor against the SHA-256 of the file the official code wrote (the file
+    itself, 2.3 MB, is not kept in git)."""
+    state = load_file(str(FIXTURE / "unmerged_ckpt" / "model.safetensors"))
+    base = load_file(str(BACKBONE / "model.safetensors"))
+    for camera in ("fixed", "in_hand"):
+        prefix = f"obs_encoders.{camera}_obs.model.base_model.model."
+        for name, value in base.items():
+            for old, new in BASE_NAMES.items():
+                name = name.replace(old, new)
+            state[prefix + name] = value.clone()  # each camera its own copy, as the official code saves
+        adapter = FIXTURE / "unmerged_ckpt" / f"{camera}_obs_encoder_lora" / "adapter_model.safetensors"
+        for name, value in load_file(str(adapter)).items():
+            name = name.removeprefix("base_model.model.").replace(".weight", ".default.weight")
+            state[prefix + name] = value
+    recorded = json.loads((FIXTURE / "model.sha256.json").read_text())
+    assert state.keys() == recorded.keys()
+    for name, value in state.items():
+        assert hashlib.sha256(value.contiguous().numpy().tobytes()).hexdigest()[:16] == recorded[name], name
+    return state
+
+
+@pytest.fixture(scope="module")
+def checkpoints(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    full = tmp_path_factory.mktemp("official") / "model.safetensors"
+    save_file(official_full_state_dict(), str(full))
+    return {"full": full, "unmerged": FIXTURE / "unmerged_ckpt"}
 
 
 @pytest.fixture(scope="module")
@@ -48,10 +87,12 @@ def official_observation(golden: dict[str, np.ndarray]) -> dict:
     return {K.IMAGES: frames, K.PROPRIO: proprio[None]}
 
 
-@pytest.mark.parametrize("form", list(CHECKPOINTS))
-def test_imported_checkpoint_predicts_the_official_actions(form: str, golden, tmp_path: Path) -> None:
+@pytest.mark.parametrize("form", FORMS)
+def test_imported_checkpoint_predicts_the_official_actions(
+    form: str, golden, checkpoints, tmp_path: Path
+) -> None:
     folder = import_official_cage(
-        CHECKPOINTS[form], FIXTURE / "config.yaml", tmp_path / "policy", backbone=str(BACKBONE)
+        checkpoints[form], FIXTURE / "config.yaml", tmp_path / "policy", backbone=str(BACKBONE)
     )
     policy = DiffusionPolicy.from_pretrained(folder)
     assert isinstance(policy, CAGE) and policy.cameras == ("fixed", "in_hand") and policy.obs_horizon == 4
@@ -75,12 +116,12 @@ def test_imported_checkpoint_predicts_the_official_actions(form: str, golden, tm
     assert (other[0] - torch.from_numpy(golden["actions"])).abs().max() > 1e-2
 
 
-def test_both_formats_and_model_bin_give_the_same_weights(tmp_path: Path) -> None:
-    state = load_file(str(CHECKPOINTS["full"]))
+def test_both_formats_and_model_bin_give_the_same_weights(checkpoints, tmp_path: Path) -> None:
+    state = load_file(str(checkpoints["full"]))
     torch.save(state, tmp_path / "model.bin")
     folders = {
         form: import_official_cage(path, FIXTURE / "config.yaml", tmp_path / form, backbone=str(BACKBONE))
-        for form, path in {**CHECKPOINTS, "bin": tmp_path / "model.bin"}.items()
+        for form, path in {**checkpoints, "bin": tmp_path / "model.bin"}.items()
     }
     weights = {
         form: DiffusionPolicy.from_pretrained(f, inference=False).state_dict() for form, f in folders.items()
@@ -96,7 +137,7 @@ def test_both_formats_and_model_bin_give_the_same_weights(tmp_path: Path) -> Non
     assert normalizer["width_max"] == pytest.approx(0.11)
 
 
-def test_transformers_4_names_of_dinov2_import_alike(tmp_path: Path) -> None:
+def test_transformers_4_names_of_dinov2_import_alike(checkpoints, tmp_path: Path) -> None:
     """Official checkpoints written under transformers 4.x name DINOv2's attention query/key/value/dense."""
     renames = {
         ".attention.q_proj.": ".attention.attention.query.",
@@ -107,7 +148,7 @@ def test_transformers_4_names_of_dinov2_import_alike(tmp_path: Path) -> None:
         ".attention.o_proj.": ".attention.output.dense.",
     }
     old = {}
-    for key, value in load_file(str(CHECKPOINTS["full"])).items():
+    for key, value in load_file(str(checkpoints["full"])).items():
         for new_name, old_name in renames.items():
             key = key.replace(new_name, old_name)
         old[key] = value
@@ -115,14 +156,14 @@ def test_transformers_4_names_of_dinov2_import_alike(tmp_path: Path) -> None:
     save_file(old, str(tmp_path / "model.safetensors"))
     config, backbone = FIXTURE / "config.yaml", str(BACKBONE)
     folders = [import_official_cage(path, config, tmp_path / name, backbone) for name, path in
-               (("old", tmp_path / "model.safetensors"), ("new", CHECKPOINTS["full"]))]  # fmt: skip
+               (("old", tmp_path / "model.safetensors"), ("new", checkpoints["full"]))]  # fmt: skip
     old_state, new_state = (DiffusionPolicy.from_pretrained(f, inference=False).state_dict() for f in folders)
     assert old_state.keys() == new_state.keys()
     assert all(torch.equal(old_state[k], new_state[k]) for k in new_state)
 
 
-def test_cli_imports_describes_and_refuses_to_overwrite(tmp_path: Path, capsys) -> None:
-    args = ["import", "official-cage", "--ckpt", str(CHECKPOINTS["unmerged"]), "--config"]
+def test_cli_imports_describes_and_refuses_to_overwrite(checkpoints, tmp_path: Path, capsys) -> None:
+    args = ["import", "official-cage", "--ckpt", str(checkpoints["unmerged"]), "--config"]
     args += [str(FIXTURE / "config.yaml"), "--backbone", str(BACKBONE), "--out", str(tmp_path / "p")]
     assert main(args) == 0
     assert (tmp_path / "p" / "model.safetensors").is_file()
@@ -138,7 +179,7 @@ def test_cli_imports_describes_and_refuses_to_overwrite(tmp_path: Path, capsys) 
 
 
 def write_checkpoint(tmp_path: Path, change) -> Path:
-    state = load_file(str(CHECKPOINTS["full"]))
+    state = official_full_state_dict()
     change(state)
     save_file(state, str(tmp_path / "model.safetensors"))
     return tmp_path / "model.safetensors"
@@ -177,17 +218,17 @@ def test_every_tensor_is_mapped_or_named_in_one_error(tmp_path: Path) -> None:
     assert not any((tmp_path / name / "out").exists() for name in ("dropped", "unknown", "shape", "bases"))
 
 
-def test_config_errors_name_the_file_and_field(tmp_path: Path) -> None:
+def test_config_errors_name_the_file_and_field(checkpoints, tmp_path: Path) -> None:
     official = yaml.safe_load((FIXTURE / "config.yaml").read_text())
     official["dataset"]["act_repr"] = "delta_xyz"
     (tmp_path / "delta.yaml").write_text(yaml.safe_dump(official))
     with pytest.raises(OfficialCheckpointError, match=r"delta.yaml: dataset.act_repr is 'delta_xyz'"):
-        import_official_cage(CHECKPOINTS["full"], tmp_path / "delta.yaml", tmp_path / "out", str(BACKBONE))
+        import_official_cage(checkpoints["full"], tmp_path / "delta.yaml", tmp_path / "out", str(BACKBONE))
     del official["model"]["obs_dim"]
     official["dataset"]["act_repr"] = "rel"
     (tmp_path / "no_dim.yaml").write_text(yaml.safe_dump(official))
     with pytest.raises(OfficialCheckpointError, match=r"no_dim.yaml: missing field 'obs_dim'"):
-        import_official_cage(CHECKPOINTS["full"], tmp_path / "no_dim.yaml", tmp_path / "out", str(BACKBONE))
+        import_official_cage(checkpoints["full"], tmp_path / "no_dim.yaml", tmp_path / "out", str(BACKBONE))
 
 
 def test_the_full_size_official_policy_maps_onto_cage_name_for_name() -> None:

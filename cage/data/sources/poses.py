@@ -3,7 +3,7 @@
 A converter (`cage.data.sources.lerobot`, ...) is told by a `PoseMapping` which indices of a state or
 action vector hold the position, the rotation (in one of `ROTATION_SIZES`'s conventions) and the gripper
 width, and gets float32 (T, 10) poses back: xyz (m), rot6d (first two rows of the rotation matrix),
-width (m). Pure numpy; jsonargparse builds a mapping from ``--state.position [0,1,2] ...``.
+width (m). jsonargparse builds a mapping from ``--state.position [0,1,2] ...``.
 """
 
 from __future__ import annotations
@@ -14,6 +14,9 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
+import torch
+
+from cage.data.actions import rot6d_to_matrix
 
 RotationFormat = Literal["quat_xyzw", "quat_wxyz", "axis_angle", "euler", "matrix", "rot6d", "rot6d_columns"]
 ROTATION_SIZES = {"quat_xyzw": 4, "quat_wxyz": 4, "axis_angle": 3, "euler": 3, "matrix": 9}
@@ -133,13 +136,9 @@ def rotation_matrices(values: np.ndarray, fmt: str, axes: str = "xyz", degrees: 
         return first @ second @ third if axes.isupper() else third @ second @ first
     if fmt == "matrix":
         return values.reshape(-1, 3, 3)
-    if fmt == "rot6d":
-        return np.concatenate([values.reshape(-1, 2, 3), np.cross(values[:, :3], values[:, 3:])[:, None]], 1)
-    if fmt == "rot6d_columns":  # Gram-Schmidt on the two columns: every row needs all three
-        b1 = values[:, :3] / np.linalg.norm(values[:, :3], axis=1, keepdims=True)
-        b2 = values[:, 3:] - (b1 * values[:, 3:]).sum(1, keepdims=True) * b1
-        b2 = b2 / np.linalg.norm(b2, axis=1, keepdims=True)
-        return np.stack([b1, b2, np.cross(b1, b2)], axis=2)
+    if fmt in ("rot6d", "rot6d_columns"):  # cage's own Gram-Schmidt; two columns are two rows of R^T
+        matrices = rot6d_to_matrix(torch.from_numpy(values)).numpy()
+        return matrices if fmt == "rot6d" else matrices.transpose(0, 2, 1)
     raise ValueError(f"unknown rotation format {fmt!r}; expected one of {', '.join(ROTATION_SIZES)}")
 
 

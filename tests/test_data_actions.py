@@ -13,6 +13,7 @@ from cage.data.actions import (
     pose10_to_matrix,
     rot6d_to_matrix,
 )
+from cage.data.windows import chunk_reach
 from tests.conftest import random_rotations
 
 LOW, HIGH, WIDTH_MAX = (0.2, -0.4, 0.0), (0.8, 0.4, 0.4), 0.1
@@ -111,9 +112,42 @@ def test_relative_chunks_within_reach_stay_in_unit_range_whatever_the_reference_
     assert torch.allclose(xyz[:, 0].norm(dim=-1), torch.ones(256, dtype=torch.float64))  # reach -> 1
 
 
+def test_the_data_reach_per_axis_fills_the_unit_range_whatever_the_references_rotations():
+    # Chunks whose references point every way (a real robot's tool is not always top-down): the offsets
+    # `chunk_reach` measures in each reference's frame are the ones the codec divides, so every target
+    # stays in [-1, 1] and each axis reaches 1: no part of DDIM's range is clipped or left unused.
+    generator = torch.Generator().manual_seed(3)
+    rotations = random_rotations(64, generator)
+    path = torch.cumsum(0.02 * torch.randn(64, 3, generator=generator, dtype=torch.float64), dim=0)
+    pose = torch.eye(4, dtype=torch.float64).repeat(64, 1, 1)
+    pose[:, :3, :3], pose[:, :3, 3] = rotations, path + 0.5
+    proprio = matrix_to_pose10(pose, torch.full((64,), 0.05, dtype=torch.float64))  # (64, 10)
+    action = torch.roll(proprio, -2, dims=0)  # the command leads the measurement
+    reach = chunk_reach(proprio.numpy(), action.numpy(), action_horizon=8)
+    assert reach.shape == (3,) and len(set(reach.round(6))) == 3  # one value per axis
+    codec = ActionCodec("relative", LOW, HIGH, WIDTH_MAX, reach=reach.tolist()).double()
+    rows = torch.clamp(torch.arange(64)[:, None] + torch.arange(8), max=63)  # the windows' chunks
+    reference, _ = pose10_to_matrix(proprio)
+    xyz = codec.encode(action[rows], reference)[..., :3]  # (64, 8, 3)
+    assert torch.allclose(xyz.abs().amax(dim=(0, 1)), torch.ones(3, dtype=torch.float64))
+    assert torch.allclose(
+        codec.decode(codec.encode(action[rows], reference), reference), action[rows], atol=1e-9
+    )
+
+
+def test_one_reach_value_applies_to_every_axis_and_a_bad_one_is_refused():
+    assert ActionCodec("relative", LOW, HIGH, WIDTH_MAX, reach=0.3).reach.tolist() == pytest.approx([0.3] * 3)
+    assert ActionCodec("relative", LOW, HIGH, WIDTH_MAX, reach=[0.1, 0.2, 0.3]).bounds()["xyz_scale"] == (
+        pytest.approx([10.0, 5.0, 1 / 0.3])
+    )
+    for bad in ([0.1, 0.2], [0.1, -0.2, 0.3]):
+        with pytest.raises(ValueError, match="reach must be one or 3 values > 0"):
+            ActionCodec("relative", LOW, HIGH, WIDTH_MAX, reach=bad)
+
+
 def test_default_reach_is_the_box_diagonal_so_any_move_inside_the_box_stays_in_unit_range():
     codec = ActionCodec("relative", LOW, HIGH, WIDTH_MAX)
-    assert float(codec.reach) == pytest.approx(math.dist(LOW, HIGH))
+    assert codec.reach.tolist() == pytest.approx([math.dist(LOW, HIGH)] * 3)
     # The official scale (box extent per axis) fails here: a move across x (0.6 m) turned onto z (0.4 m).
     reference, _ = pose10_to_matrix(torch.tensor([[*LOW, 0.0, 0, 1, 0, 1, 0, 0.0]]))  # tool z along base x
     across = codec.encode(torch.tensor([[[HIGH[0], LOW[1], LOW[2], 0.0, 0, 1, 0, 1, 0, 0.0]]]), reference)
@@ -149,5 +183,5 @@ def test_codec_rejects_bad_input():
         codec.encode(torch.zeros(1, 2, 9), torch.eye(4)[None])
     with pytest.raises(ValueError, match="high > low"):
         ActionCodec("absolute", HIGH, LOW, WIDTH_MAX)
-    with pytest.raises(ValueError, match="reach must be > 0"):
+    with pytest.raises(ValueError, match="reach must be one or 3 values > 0"):
         ActionCodec("relative", LOW, HIGH, WIDTH_MAX, reach=0.0)

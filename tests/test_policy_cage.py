@@ -147,6 +147,26 @@ def test_folder_from_before_the_reach_is_refused(tmp_path: Path) -> None:
         DiffusionPolicy.from_pretrained(tmp_path / "policy")
 
 
+def test_folder_with_one_reach_for_every_axis_loads_as_the_same_normalization(tmp_path: Path) -> None:
+    """Folders exported before the per-axis reach hold one scalar for all three axes."""
+    torch.manual_seed(0)
+    policy = tiny_cage().eval()
+    policy.action_codec.set_bounds([0.1, -0.3, 0.0], [0.7, 0.3, 0.4], 0.09, reach=0.2)
+    policy.save_pretrained(tmp_path / "policy")
+    weights, normalizer = tmp_path / "policy" / "model.safetensors", tmp_path / "policy" / "normalizer.json"
+    save_file({**load_file(str(weights)), "action_codec.reach": torch.tensor(0.2)}, str(weights))
+    normalizer.write_text(json.dumps({**json.loads(normalizer.read_text()), "reach": 0.2}))
+    loaded = DiffusionPolicy.from_pretrained(tmp_path / "policy")
+    assert loaded.action_codec.reach.tolist() == pytest.approx([0.2] * 3)
+    batch = batch_for(policy)
+    torch.manual_seed(1)
+    expected = policy.action_codec.decode(policy.sample_actions(batch), torch.eye(4))
+    torch.manual_seed(1)
+    assert torch.allclose(
+        loaded.action_codec.decode(loaded.sample_actions(batch), torch.eye(4)), expected, atol=1e-4
+    )
+
+
 def test_weight_decay_goes_to_weight_matrices_by_module_type_not_by_name() -> None:
     from types import SimpleNamespace
 

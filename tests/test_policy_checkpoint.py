@@ -31,6 +31,18 @@ def test_a_checkpoint_without_ema_or_manifest_exports_its_weights(tmp_path: Path
         assert torch.equal(loaded.state_dict()[key], value), key
 
 
+def test_a_checkpoint_with_one_reach_for_every_axis_loads_as_the_same_normalization(tmp_path: Path) -> None:
+    policy = tiny_cage()
+    policy.action_codec.set_bounds([0.1, -0.3, 0.0], [0.7, 0.3, 0.4], 0.09, reach=0.25)
+    checkpoint = lightning_like_checkpoint(policy)
+    checkpoint["state_dict"]["action_codec.reach"] = torch.tensor(
+        0.25
+    )  # as written before the per-axis reach
+    torch.save(checkpoint, tmp_path / "old.ckpt")
+    loaded, _ = load_checkpoint(tmp_path / "old.ckpt")
+    assert loaded.action_codec.bounds() == policy.action_codec.bounds()
+
+
 class Payload:
     """Not a tensor or a plain container: unpickling it would run arbitrary code."""
 

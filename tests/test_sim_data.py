@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from cage.cli import main
-from cage.constants import ACTION, EPISODE_INDEX, FRAME_INDEX, REFERENCE_POSE
+from cage.constants import ACTION, EPISODE_INDEX, FRAME_INDEX
 from cage.data.datamodule import DemoDataModule, split_episodes
 from cage.data.shards import iter_episodes, resolve_shards
 from cage.data.sources.sim import generate
@@ -18,7 +18,6 @@ from cage.data.spec import DataSpec
 from cage.data.windows import chunk_reach
 from cage.evaluation.positions import demo_positions, load_positions
 from cage.sim.experts import transport as transport_expert
-from tests.conftest import random_rotations
 
 SIZE = 32
 
@@ -56,29 +55,24 @@ def test_generated_shards_load_with_depth_and_calibration(sim_shards: Path) -> N
     assert [e.metadata["seed"] for e in episodes] == [5, 6]
 
 
-def test_no_relative_training_target_leaves_the_clip_range_whatever_the_reference_rotation(
+def test_relative_training_targets_fill_the_clip_range_on_every_axis_and_never_leave_it(
     sim_shards: Path,
 ) -> None:
-    # The demo's data: every served chunk, also re-encoded against randomly turned references.
+    # The demo's data, every served chunk: DDIM clips its clean-sample estimates to [-1, 1], so a target
+    # outside is never produced, and a range the targets leave unused is resolution lost.
     spec = DataSpec(("fixed", "in_hand"), obs_horizon=2, action_horizon=20, image_size=28, resize_size=32)
     datamodule = DemoDataModule(str(sim_shards), batch_size=64, num_workers=0, val_episodes=0, spec=spec)
     datamodule.setup("fit")
     codec = datamodule.action_codec
     reaches = [chunk_reach(e.proprio, e.action, 20) for _, e in iter_episodes(resolve_shards(sim_shards))]
-    assert float(codec.reach) == pytest.approx(max(reaches))
-    generator = torch.Generator().manual_seed(0)
-    targets, turned, served = [], [], set()
+    assert codec.reach.tolist() == pytest.approx(np.max(reaches, axis=0).tolist())
+    targets, served = [], set()
     for batch in datamodule.train_dataloader():
         served |= set(zip(batch[EPISODE_INDEX].tolist(), batch[FRAME_INDEX].tolist(), strict=True))
         targets.append(batch[ACTION][..., :3])
-        action = codec.decode(batch[ACTION], batch[REFERENCE_POSE])
-        reference = batch[REFERENCE_POSE].clone()
-        reference[:, :3, :3] = random_rotations(len(reference), generator).float()
-        turned.append(codec.encode(action, reference)[..., :3])
-    targets, turned = torch.cat(targets), torch.cat(turned)
+    targets = torch.cat(targets)
     assert len(served) == sum(e["num_frames"] for e in resolve_shards(sim_shards).episodes)
-    assert targets.abs().max() <= 1.0 + 1e-6 and turned.abs().max() <= 1.0 + 1e-6
-    assert targets.norm(dim=-1).max() == pytest.approx(1.0, abs=1e-5)  # the longest chunk reaches 1
+    assert torch.allclose(targets.abs().amax(dim=(0, 1)), torch.ones(3), atol=1e-5)  # each axis: max 1
 
 
 def test_parallel_workers_write_the_same_episodes(sim_shards: Path, tmp_path: Path) -> None:

@@ -83,16 +83,29 @@ def change_frame(transform: torch.Tensor, pose10: torch.Tensor) -> torch.Tensor:
     return matrix_to_pose10(transform.to(pose.dtype)[..., None, :, :] @ pose, width)
 
 
+def _as_reach(reach: float | Sequence[float] | torch.Tensor) -> list[float]:
+    """A relative codec's ``reach`` as 3 per-axis values, each > 0; one number applies to every axis (as
+    the scalar buffer of folders exported before the per-axis reach)."""
+    if isinstance(reach, torch.Tensor):
+        reach = reach.tolist()
+    values = [float(reach)] if isinstance(reach, (int, float)) else [float(v) for v in reach]
+    values = values * 3 if len(values) == 1 else values
+    if len(values) != 3 or not all(v > 0 for v in values):
+        raise ValueError(f"reach must be one or 3 values > 0 (metres per axis), got {reach=}")
+    return values
+
+
 class ActionCodec(nn.Module):
     """Robot-frame 10-D poses <-> the normalized space the diffusion model works in.
 
     - ``absolute``: xyz is mapped from the workspace box to [-1, 1] per axis.
     - ``relative``: each pose becomes ``inv(reference) @ pose`` with the reference the TCP pose at the
-      last observation; the relative xyz is divided on every axis by ``reach``, the longest translation
-      of a chunk from its reference in the training data. A rigid transform keeps lengths, so whatever
-      the reference's rotation (or the frame the poses are in), training chunks stay within [-1, 1], the
-      range DDIM's ``clip_sample`` keeps. (The official code divides by the workspace box's extent per
-      axis instead: a rotated reference turns an x offset onto an axis of smaller extent, past 1.)
+      last observation; the relative xyz is divided, per axis of the reference's frame, by ``reach``: the
+      largest offset of a chunk from its reference along that axis in the training data (`chunk_reach`).
+      Training chunks then fill [-1, 1], the range DDIM's ``clip_sample`` keeps, on every axis, whatever
+      the references' rotations (or the frame the poses are in), as min-max normalization fills it for
+      absolute actions. (The official code divides by the workspace box's extent per axis of the world
+      instead: a rotated reference turns an x offset onto an axis of smaller extent, past 1.)
     - ``relative_normalized``: the official code's ``rel``, for policies imported from it: xyz is first
       mapped from the box to [0, 1] per axis, for the poses and the reference alike, and the relative
       pose is taken between those (the rotation then acts on box-scaled coordinates); no further scale.
@@ -105,8 +118,9 @@ class ActionCodec(nn.Module):
         workspace_low: lower corner (x, y, z) of the workspace box in metres.
         workspace_high: upper corner (x, y, z) of the workspace box in metres.
         width_max: gripper width in metres that maps to +1.
-        reach: metres of relative translation that map to 1 (``chunk_reach`` of the data); None takes
-            the box's diagonal, the longest move between two poses inside it.
+        reach: metres of relative translation that map to 1, per axis of the reference's frame (3 values;
+            one applies to all three): `chunk_reach` of the data. None takes the box's diagonal on every
+            axis, the longest move between two poses inside it.
     """
 
     def __init__(
@@ -115,7 +129,7 @@ class ActionCodec(nn.Module):
         workspace_low: Sequence[float] = DEFAULT_WORKSPACE_LOW,
         workspace_high: Sequence[float] = DEFAULT_WORKSPACE_HIGH,
         width_max: float = DEFAULT_WIDTH_MAX,
-        reach: float | None = None,
+        reach: float | Sequence[float] | None = None,
     ) -> None:
         super().__init__()
         if representation not in REPRESENTATIONS:
@@ -124,11 +138,15 @@ class ActionCodec(nn.Module):
         self.register_buffer("workspace_low", torch.zeros(3))
         self.register_buffer("workspace_high", torch.ones(3))
         self.register_buffer("width_max", torch.tensor(1.0))
-        self.register_buffer("reach", torch.tensor(1.0))
+        self.register_buffer("reach", torch.ones(3))
         self.set_bounds(workspace_low, workspace_high, width_max, reach)
 
     def set_bounds(
-        self, low: Sequence[float], high: Sequence[float], width_max: float, reach: float | None = None
+        self,
+        low: Sequence[float],
+        high: Sequence[float],
+        width_max: float,
+        reach: float | Sequence[float] | None = None,
     ) -> None:
         """Replace the normalization bounds (the data module's, copied in before training)."""
         low, high, width_max = [float(v) for v in low], [float(v) for v in high], float(width_max)
@@ -138,14 +156,11 @@ class ActionCodec(nn.Module):
             )
         if not width_max > 0:
             raise ValueError(f"width_max must be > 0, got {width_max=}")
-        if reach is None:
-            reach = math.dist(low, high)
-        if not reach > 0:
-            raise ValueError(f"reach must be > 0, got {reach=}")
+        reach = _as_reach(math.dist(low, high) if reach is None else reach)
         self.workspace_low.copy_(torch.tensor(low))
         self.workspace_high.copy_(torch.tensor(high))
         self.width_max.fill_(width_max)
-        self.reach.fill_(float(reach))
+        self.reach.copy_(torch.tensor(reach))
 
     def bounds(self) -> dict[str, list[float] | float]:
         """The bounds as plain numbers (for manifests and exported policies).
@@ -158,7 +173,7 @@ class ActionCodec(nn.Module):
             "workspace_low": self.workspace_low.tolist(),
             "workspace_high": self.workspace_high.tolist(),
             "width_max": float(self.width_max),
-            "reach": float(self.reach),
+            "reach": self.reach.tolist(),
             "xyz_scale": self._scale().tolist(),
         }
 
@@ -169,7 +184,7 @@ class ActionCodec(nn.Module):
             return 2.0 / (self.workspace_high - self.workspace_low)
         if self.representation == "relative_normalized":
             return 1.0 / (self.workspace_high - self.workspace_low)
-        return (1.0 / self.reach).expand(3)
+        return 1.0 / self.reach
 
     def _to_unit_box(self, pose: torch.Tensor) -> torch.Tensor:
         """Homogeneous poses (..., 4, 4) with xyz mapped from the box to [0, 1] (relative_normalized)."""

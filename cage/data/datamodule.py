@@ -96,9 +96,10 @@ class DemoDataModule(L.LightningDataModule):
             box around that robot-frame box, through the manifest's ``camera_to_base``).
         workspace_high: (x, y, z) upper corner, given together with ``workspace_low``.
         width_max: gripper width mapped to +1; None: the largest width in the manifest statistics.
-        reach: metres of relative translation mapped to 1 (relative actions); None: the longest
-            translation of a served action chunk from its reference pose over all episodes
-            (`chunk_reach`), so that no training target leaves DDIM's clip range.
+        reach: metres of relative translation mapped to 1 per axis of the reference pose's frame
+            (relative actions; one value or 3); None: the largest offset of a served action chunk from
+            its reference along each axis over all episodes (`chunk_reach`), so that the training targets
+            fill DDIM's clip range and none leaves it.
         shuffle_buffer: windows per worker in the streaming shuffle.
         seed: seed of the validation split, epoch permutations, shuffling and augmentation.
         spec: what to serve; None takes ``trainer.lightning_module.data_spec`` in `setup`.
@@ -119,7 +120,7 @@ class DemoDataModule(L.LightningDataModule):
         workspace_low: list[float] | None = None,
         workspace_high: list[float] | None = None,
         width_max: float | None = None,
-        reach: float | None = None,
+        reach: float | Sequence[float] | None = None,
         shuffle_buffer: int = 1000,
         seed: int = 42,
         spec: DataSpec | None = None,
@@ -167,10 +168,15 @@ class DemoDataModule(L.LightningDataModule):
         bounds = self._bounds(shard_set, spec.action_frame)
         reach = self.reach
         if reach is None:
-            reach = max(
-                chunk_reach(*(a if frames is None else a[frames[e]] for a in poses[e]), spec.action_horizon)
-                for e in poses
-            )
+            reach = np.max(
+                [
+                    chunk_reach(
+                        *(a if frames is None else a[frames[e]] for a in poses[e]), spec.action_horizon
+                    )
+                    for e in poses
+                ],
+                axis=0,
+            ).tolist()
         self.action_codec = ActionCodec(spec.action_representation, *bounds, reach=reach)
         train, val = split_episodes([e["index"] for e in shard_set.episodes], self.val_episodes, self.seed)
         rank, world_size = (self.trainer.global_rank, self.trainer.world_size) if self.trainer else (0, 1)

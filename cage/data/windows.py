@@ -89,23 +89,26 @@ def moving_frames(
     return np.asarray(kept, dtype=np.int64)
 
 
-def chunk_reach(proprio: np.ndarray, action: np.ndarray, action_horizon: int) -> float:
-    """The longest translation of an action chunk from its reference pose, over an episode's windows.
+def chunk_reach(proprio: np.ndarray, action: np.ndarray, action_horizon: int) -> np.ndarray:
+    """The largest offset of an action chunk from its reference pose along each axis of that pose's frame.
 
     The reference of the window at row ``t`` is the proprio pose there (the last observation); its chunk
-    is rows t..t+T_a-1 of the actions, clipped at the end as `window_indices` does. Lengths do not
-    depend on the frame, so it holds in the robot frame and in any camera's.
+    is rows t..t+T_a-1 of the actions, clipped at the end as `window_indices` does. The offsets are taken
+    in the reference's own frame, as the relative codec encodes them, so they do not depend on the frame
+    the poses are recorded in (robot base or a camera).
 
     Args:
         proprio: (T, 10) measured poses. action: (T, 10) commanded poses. action_horizon: T_a.
 
     Returns:
-        The largest ``|action[t + i].xyz - proprio[t].xyz|``, metres.
+        (3,) the largest ``|inv(reference) @ action[t + i]|`` translation per axis, metres.
     """
     num_frames = len(proprio)
     rows = np.minimum(np.arange(num_frames)[:, None] + np.arange(action_horizon), num_frames - 1)  # (T, T_a)
     offsets = action[rows, :3].astype(np.float64) - proprio[:, None, :3].astype(np.float64)  # (T, T_a, 3)
-    return float(np.linalg.norm(offsets, axis=-1).max())
+    rotation = rot6d_to_matrix(torch.from_numpy(proprio[:, 3:9].astype(np.float64))).numpy()  # (T, 3, 3)
+    local = np.einsum("tji,tkj->tki", rotation, offsets)  # R^T @ offset: (T, T_a, 3) in the reference frame
+    return np.abs(local).max(axis=(0, 1))
 
 
 @dataclass

@@ -26,7 +26,7 @@ from cage.data.actions import ActionCodec, Representation, change_frame, invert_
 from cage.data.augment import FrameResize
 from cage.data.observation import camera_extrinsics, observation_batch
 from cage.data.spec import DataSpec
-from cage.policies.folder import jsonable_config, load_policy, save_policy
+from cage.policies.folder import jsonable_config, load_policy, per_axis_reach, save_policy
 
 ACTION_ERRORS = ("xyz_error_m", "rotation_error_deg", "width_error_m")  # val/ and test/ metrics
 CHECKPOINT_MANIFEST_KEY = "cage_data_manifest"  # the training data's manifest inside a checkpoint
@@ -362,6 +362,7 @@ class DiffusionPolicy(pl.LightningModule):
         own = self.state_dict()
         for key in ("state_dict", "current_model_state"):
             if key in checkpoint:
+                per_axis_reach(checkpoint[key])
                 for name in self.referenced_state_keys():
                     checkpoint[key].setdefault(name, own[name])
         if self.data_manifest is None:
@@ -374,7 +375,7 @@ class DiffusionPolicy(pl.LightningModule):
                 state["action_codec.workspace_low"].tolist(),
                 state["action_codec.workspace_high"].tolist(),
                 float(state["action_codec.width_max"]),
-                float(state["action_codec.reach"]),
+                state["action_codec.reach"],
             )
 
     # ----------------------------------------------------------------------------------------------
@@ -410,7 +411,7 @@ def _copy_bounds(source: ActionCodec, target: ActionCodec) -> None:
         source.workspace_low.tolist(),
         source.workspace_high.tolist(),
         float(source.width_max),
-        float(source.reach),
+        source.reach.tolist(),
     )
 
 

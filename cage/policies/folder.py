@@ -55,7 +55,7 @@ def load_policy(
     """Rebuild the policy of a folder; its class must be ``base`` or a subclass (see `from_pretrained`)."""
     folder = Path(folder)
     policy = build_policy(folder, base)
-    state = load_file(str(folder / WEIGHTS_NAME), device=str(map_location))
+    state = per_axis_reach(load_file(str(folder / WEIGHTS_NAME), device=str(map_location)))
     missing, unexpected = policy.load_state_dict(state, strict=False)
     missing = set(missing) - policy.referenced_state_keys()
     if "action_codec.reach" in missing and policy.action_codec.representation == "absolute":
@@ -114,6 +114,15 @@ def jsonable_config(value: Any) -> Any:
     if isinstance(value, float) and not math.isfinite(value):
         raise ValueError(f"cannot export a non-finite hyper-parameter {value!r}")
     return value
+
+
+def per_axis_reach(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """A state dict with the codec's ``reach`` as 3 per-axis values (it was one scalar for every axis
+    before): the same normalization, in the buffer's current shape. Changes ``state`` in place."""
+    key = "action_codec.reach"
+    if key in state and state[key].ndim == 0:
+        state[key] = state[key].expand(3).clone()
+    return state
 
 
 def _check_normalizer(path: Path, bounds: dict[str, Any]) -> None:

@@ -5,8 +5,10 @@
 # map do. The boxes after the encoder are CAGE's: the causal perceiver (T_o latents) and the Attn-UNet.
 trainer:
   # The budget: 45 minutes. make demo's 100 demonstrations (90 train episodes) make 493 steps an epoch:
-  # 15 epochs are 7,395 steps, measured at 43 minutes (2.9 steps/s); the guard keeps the budget on a slower day.
-  max_epochs: 15
+  # 15 epochs (7,395 steps) took 38 to 43 minutes on 2 cores (3.2 to 2.9 steps/s), and the learning curve
+  # still climbed at the end; 17 (8,381 steps) fit on the faster days, the guard keeps the budget on a
+  # slower one.
+  max_epochs: 17
   max_time: "00:00:45:00"
   check_val_every_n_epoch: 5
   callbacks:

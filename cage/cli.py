@@ -24,6 +24,9 @@
 - ``cage reliance --ckpt POLICY --shards DIR [--split val]``: how much the policy's denoising loss depends
   on each input (images per camera, proprioception), each swapped with another episode's
   (`cage.evaluation.reliance`).
+- ``cage replay --policy POLICY --shards DIR [--episodes [0,3]] [--out DIR]``: open-loop replay, the sampled
+  chunks on recorded observations against the demonstration and a hold-still chunk, with a check that the
+  policy reads its images (`cage.evaluation.replay`).
 - ``cage study list | run NAME [--preset smoke|cpu|paper] | report NAME``: the experiment registry's
   studies (`cage.study`), as nested MLflow runs, and their tables rebuilt from MLflow.
 """
@@ -50,6 +53,7 @@ EXTRA_COMMANDS = {
     "evaluate": "closed-loop evaluation in cage.sim: `cage evaluate --ckpt POLICY --task transport`",
     "curve": "closed-loop success of a run's kept checkpoints: `cage curve --run RUN --task transport`",
     "reliance": "which inputs a policy uses: `cage reliance --ckpt POLICY --shards DIR` (offline)",
+    "replay": "open-loop replay on recorded episodes: `cage replay --policy POLICY --shards DIR`",
     "study": "registry studies: `cage study list | run NAME [--preset smoke|cpu|paper] | report NAME`",
 }
 
@@ -222,6 +226,36 @@ def reliance_main(argv: list[str]) -> int:
     return 0
 
 
+def replay_main(argv: list[str]) -> int:
+    """``cage replay --policy POLICY --shards DIR [--episodes [0,3]] [--out DIR] [--threads N]``."""
+    from jsonargparse import ArgumentParser
+
+    from cage import tracking
+    from cage.evaluation.replay import format_replay, policy_replay
+
+    parser = ArgumentParser(
+        prog="cage replay",
+        description="Sampled chunks on recorded episodes against the demonstrated ones (open loop).",
+    )
+    parser.add_argument(
+        "--policy", required=True, help="exported policy: a folder, runs:/<run id>/policy or models:/..."
+    )
+    parser.add_argument(
+        "--tracking_uri", type=str | None, default=None, help="MLflow store of runs:/ and models:/ URIs"
+    )
+    parser.add_argument("--threads", type=int | None, default=None, help=THREADS_HELP)
+    parser.add_function_arguments(policy_replay, skip={"policy_folder"})
+    options = parser.parse_args(argv).as_dict()
+    limit_threads(options.pop("threads"))
+    policy, uri = options.pop("policy"), options.pop("tracking_uri")
+    with tracking.resolve_policy(policy, uri) as (folder, _):
+        document = policy_replay(folder, **options)
+    print(format_replay(document))
+    if options.get("out"):
+        print(f"Wrote {options['out']}/replay.json and a plot per episode")
+    return 0
+
+
 def curve_main(argv: list[str]) -> int:
     """``cage curve --run RUN --task TASK [--trials 6] [--level L0] [--out DIR] [--threads N]``."""
     from jsonargparse import ArgumentParser
@@ -297,6 +331,8 @@ def _dispatch(argv: list[str], from_sys_argv: bool = False) -> int:
         return curve_main(argv[1:])
     if argv and argv[0] == "reliance":
         return reliance_main(argv[1:])
+    if argv and argv[0] == "replay":
+        return replay_main(argv[1:])
     if argv and argv[0] == "study":
         return study_main(argv[1:])
     if not argv or argv[0] in ("-h", "--help"):

@@ -13,6 +13,7 @@ from einops import rearrange
 from cage import constants as K
 from cage.data.actions import change_frame, matrix_to_pose10
 from cage.data.sources.synthetic import synthetic_episodes
+from cage.nn import ConvNetEncoder, ResNetEncoder
 from cage.policies import CAGE, DP, DiffusionPolicy, RISELite
 from tests.test_policy_cage import batch_for, tiny_cage
 
@@ -42,9 +43,11 @@ def assert_every_trainable_parameter_gets_a_gradient(policy: torch.nn.Module, ba
 # ------------------------------------------------------------------------------------------------------ DP
 
 
-def test_dp_reads_images_only_and_every_part_trains() -> None:
+@pytest.mark.parametrize(("encoder", "encoder_cls"), [("resnet", ResNetEncoder), ("cnn", ConvNetEncoder)])
+def test_dp_reads_images_only_and_every_part_trains(encoder: str, encoder_cls: type) -> None:
     torch.manual_seed(0)
-    policy = DP(**TINY_DP, num_inference_steps=4)
+    policy = DP(**TINY_DP, encoder=encoder, cnn_channels=(8, 8, 8), num_inference_steps=4)
+    assert isinstance(policy.encoder, encoder_cls)
     assert not policy.data_spec.proprio and policy.data_spec.depth_cameras == ()
     assert (policy.obs_horizon, policy.action_horizon) == (2, 16)
     batch = batch_for(policy)
@@ -200,6 +203,11 @@ def test_cage_without_the_proprio_prefix_denoises_from_images_alone() -> None:
     assert not torch.allclose(
         policy.predict_noise(noisy, steps, policy.encode_observations(other_images), batch), prediction
     )
+
+
+def test_dp_encoder_choice_is_validated() -> None:
+    with pytest.raises(ValueError, match="unknown encoder 'vit'"):
+        DP(**TINY_DP, encoder="vit")
 
 
 def test_cage_box_choices_are_validated() -> None:

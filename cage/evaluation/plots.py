@@ -1,4 +1,5 @@
-"""Figures of an evaluation: stage-wise success per level, the map of evaluation positions, learning curves.
+"""Figures of an evaluation: stage-wise success per level, the map of evaluation positions, learning curves,
+open-loop replays.
 
 Built on matplotlib's object-oriented API with the Agg canvas, so nothing touches pyplot's global
 state or needs a display. Each function returns PNG bytes (the caller writes them atomically).
@@ -126,6 +127,35 @@ def plot_curve(document: Mapping[str, Any]) -> bytes:
     ax.set_title(f"{document['task']}: {document['trials']} trials per checkpoint")
     ax.grid(alpha=0.3)
     ax.legend(loc="upper left")
+    return _png(figure)
+
+
+def plot_replay(replay: Any, title: str, every: int = 4) -> bytes:
+    """Open-loop replay of one episode (`EpisodeReplay`): the demonstrated x, y, z and width over time,
+    with the chunk the policy sampled at every ``every``-th frame drawn from that frame on."""
+    num_frames, horizon = replay.predicted.shape[:2]
+    figure = Figure(figsize=(9.0, 5.6), layout="constrained")
+    FigureCanvasAgg(figure)
+    axes = figure.subplots(2, 2, sharex=True).flatten()
+    for ax, (dim, label) in zip(
+        axes, ((0, "x (m)"), (1, "y (m)"), (2, "z (m)"), (9, "width (m)")), strict=True
+    ):
+        ax.plot(
+            np.arange(num_frames), replay.demonstrated[:, 0, dim], color="black", lw=1.5, label="demonstrated"
+        )
+        for t in range(0, num_frames, every):
+            steps = np.arange(t, t + horizon)
+            ax.plot(steps, replay.predicted[t, :, dim], color=STAGE_COLORS[0], lw=0.8, alpha=0.7,
+                    label="sampled chunks" if t == 0 else None)  # fmt: skip
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    for ax in axes[2:]:
+        ax.set_xlabel("frame")
+    axes[0].legend(loc="best", fontsize=8)
+    figure.suptitle(
+        f"{title}: chunks {replay.xyz_error * 100:.1f} cm from the demonstration, holding still "
+        f"{replay.hold_error * 100:.1f} cm"
+    )
     return _png(figure)
 
 

@@ -20,7 +20,7 @@ from torch import nn
 
 from cage import constants as K
 from cage.data.spec import DataSpec
-from cage.nn import ConditionalUnet1D, ResNetEncoder
+from cage.nn import ConditionalUnet1D, ConvNetEncoder, ResNetEncoder
 from cage.nn.resnet import ResNetName
 from cage.policies.base import DiffusionPolicy
 
@@ -36,7 +36,10 @@ class DP(DiffusionPolicy):
             baseline shares; the TCP is not an input, it only anchors the actions) or "absolute".
         image_size: encoder input side (224, as CAGE).
         resize_size: frames are resized to this before the crop (256).
+        encoder: "resnet" (DP's) or "cnn": the small keypoint CNN of CAGE's CPU preset (`ConvNetEncoder`),
+            for a DP on the same encoder budget.
         resnet: "resnet18" / "resnet34" / "resnet50" (CAGE's baseline: ResNet-50; DP's own: ResNet-18).
+        cnn_channels: layer widths of the "cnn" encoder.
         feature_dim: features per camera and frame, 2 x the spatial-softmax keypoints (512).
         unet_down_dims: channel widths of the UNet levels.
         unet_kernel_size: temporal convolution kernel (5).
@@ -52,7 +55,9 @@ class DP(DiffusionPolicy):
         action_representation: Literal["relative", "absolute"] = "relative",
         image_size: int = 224,
         resize_size: int = 256,
+        encoder: Literal["resnet", "cnn"] = "resnet",
         resnet: ResNetName = "resnet50",
+        cnn_channels: Sequence[int] = (32, 64, 64, 64),
         feature_dim: int = 512,
         unet_down_dims: Sequence[int] = (256, 512, 1024),
         unet_kernel_size: int = 5,
@@ -69,8 +74,13 @@ class DP(DiffusionPolicy):
             **kwargs,
         )
         self.save_hyperparameters(logger=False)  # TrackedConfig logs them, prefixed (model/init_args/lr)
-        # 1. Image encoder: one ResNet (GroupNorm, random init) + spatial softmax per camera.
-        self.encoder = ResNetEncoder(self.cameras, resnet=resnet, out_dim=feature_dim)
+        # 1. Image encoder: one ResNet (GroupNorm, random init) or small CNN + spatial softmax per camera.
+        if encoder == "resnet":
+            self.encoder = ResNetEncoder(self.cameras, resnet=resnet, out_dim=feature_dim)
+        elif encoder == "cnn":
+            self.encoder = ConvNetEncoder(self.cameras, channels=cnn_channels, out_dim=feature_dim)
+        else:
+            raise ValueError(f"unknown encoder {encoder!r}; expected 'resnet' or 'cnn'")
         # 2. FiLM UNet on the step embedding ++ the N_cam x T_o features, flattened.
         self.noise_predictor = ConditionalUnet1D(
             input_dim=K.ACTION_DIM,

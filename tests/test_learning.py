@@ -3,9 +3,9 @@
 Each policy is trained as ``cage fit`` trains it (shards -> `DemoDataModule` -> Lightning `Trainer`, with
 `DiffusionEMA`), then asked for action chunks through `predict_action` with the recorded raw frames and
 poses, as a robot would ask. Its sampled chunks must land several times closer to the demonstrated ones
-than a chunk that stays where the gripper is. A window whose actions are cut from the wrong frames, a
-normalization that decodes with other bounds than it encoded with, or a loss that does not train leaves a
-policy no better than standing still.
+than a chunk that stays where the gripper is. A normalization that decodes with other bounds than it
+encoded with, actions cut from the wrong frames (one frame early already), or a loss that does not train
+brings the policy below that bar.
 
 The demonstrated chunks come from `replay_episode`, which cuts them from the recorded episodes directly,
 not through the data module's windowing, so that a bug there cannot hide behind the same bug in the

@@ -38,6 +38,7 @@ import os
 import sys
 import warnings
 from pathlib import Path
+from typing import Any
 
 from cage.training import CageCLI, MetaCLI, describe
 from cage.utils import limit_threads
@@ -198,58 +199,62 @@ def evaluate_main(argv: list[str]) -> int:
     return 0
 
 
-def reliance_main(argv: list[str]) -> int:
-    """``cage reliance --ckpt POLICY --shards DIR [--split val|train] [--windows 256] [--out FILE]``."""
+def _run_on_policy(
+    argv: list[str], prog: str, description: str, function: Any, flag: str = "--ckpt"
+) -> tuple[Any, dict[str, Any]]:
+    """Parse and run a command that calls ``function(policy_folder, **options)`` on one exported policy.
+
+    The policy comes from ``flag`` (a folder, ``runs:/`` or ``models:/``, resolved against
+    ``--tracking_uri``); ``--threads`` limits torch; every other option is ``function``'s own.
+
+    Returns:
+        ``function``'s result and the options it was given.
+    """
     from jsonargparse import ArgumentParser
 
     from cage import tracking
-    from cage.evaluation.reliance import format_reliance, policy_reliance
 
-    parser = ArgumentParser(
-        prog="cage reliance",
-        description="Denoising loss of a policy with each input swapped with another episode's.",
-    )
+    parser = ArgumentParser(prog=prog, description=description)
     parser.add_argument(
-        "--ckpt", required=True, help="exported policy: a folder, runs:/<run id>/policy or models:/..."
+        flag, required=True, help="exported policy: a folder, runs:/<run id>/policy or models:/..."
     )
     parser.add_argument(
         "--tracking_uri", type=str | None, default=None, help="MLflow store of runs:/ and models:/ URIs"
     )
     parser.add_argument("--threads", type=int | None, default=None, help=THREADS_HELP)
-    parser.add_function_arguments(policy_reliance, skip={"policy_folder"})
+    parser.add_function_arguments(function, skip={"policy_folder"})
     options = parser.parse_args(argv).as_dict()
     limit_threads(options.pop("threads"))
-    ckpt, uri = options.pop("ckpt"), options.pop("tracking_uri")
-    with tracking.resolve_policy(ckpt, uri) as (folder, _):
-        result = policy_reliance(folder, **options)
+    policy, uri = options.pop(flag.lstrip("-")), options.pop("tracking_uri")
+    with tracking.resolve_policy(policy, uri) as (folder, _):
+        return function(folder, **options), options
+
+
+def reliance_main(argv: list[str]) -> int:
+    """``cage reliance --ckpt POLICY --shards DIR [--split val|train] [--windows 256] [--out FILE]``."""
+    from cage.evaluation.reliance import format_reliance, policy_reliance
+
+    result, _ = _run_on_policy(
+        argv,
+        "cage reliance",
+        "Denoising loss of a policy with each input swapped with another episode's.",
+        policy_reliance,
+    )
     print(format_reliance(result))
     return 0
 
 
 def replay_main(argv: list[str]) -> int:
     """``cage replay --policy POLICY --shards DIR [--episodes [0,3]] [--out DIR] [--threads N]``."""
-    from jsonargparse import ArgumentParser
-
-    from cage import tracking
     from cage.evaluation.replay import format_replay, policy_replay
 
-    parser = ArgumentParser(
-        prog="cage replay",
-        description="Sampled chunks on recorded episodes against the demonstrated ones (open loop).",
+    document, options = _run_on_policy(
+        argv,
+        "cage replay",
+        "Sampled chunks on recorded episodes against the demonstrated ones (open loop).",
+        policy_replay,
+        flag="--policy",
     )
-    parser.add_argument(
-        "--policy", required=True, help="exported policy: a folder, runs:/<run id>/policy or models:/..."
-    )
-    parser.add_argument(
-        "--tracking_uri", type=str | None, default=None, help="MLflow store of runs:/ and models:/ URIs"
-    )
-    parser.add_argument("--threads", type=int | None, default=None, help=THREADS_HELP)
-    parser.add_function_arguments(policy_replay, skip={"policy_folder"})
-    options = parser.parse_args(argv).as_dict()
-    limit_threads(options.pop("threads"))
-    policy, uri = options.pop("policy"), options.pop("tracking_uri")
-    with tracking.resolve_policy(policy, uri) as (folder, _):
-        document = policy_replay(folder, **options)
     print(format_replay(document))
     if options.get("out"):
         print(f"Wrote {options['out']}/replay.json and a plot per episode")

@@ -1,4 +1,5 @@
-"""Training callbacks: EMA with Diffusion Policy's warm-up, throughput, config tracking, policy export."""
+"""Training callbacks: EMA with Diffusion Policy's warm-up, throughput, config tracking, policy export, and
+closed-loop success in the simulator as a metric to select checkpoints by."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ from typing import Any
 
 import lightning.pytorch as pl
 import torch
-from lightning.pytorch.callbacks import Callback, WeightAveraging
+from lightning.pytorch.callbacks import Callback, ModelCheckpoint, WeightAveraging
 from lightning.pytorch.cli import SaveConfigCallback
 from lightning.pytorch.loggers import MLFlowLogger
 from lightning.pytorch.utilities import rank_zero_info
@@ -58,6 +59,11 @@ class DiffusionEMA(WeightAveraging):
         step = torch.as_tensor(step, dtype=torch.float64) - 1
         value = 1.0 - (1.0 + step.clamp(min=0) / self.inv_gamma) ** -self.power
         return torch.where(step <= 0, torch.zeros_like(value), value).clamp(self.min_decay, self.max_decay)
+
+    @property
+    def averaged_module(self) -> pl.LightningModule | None:
+        """The averaged copy of the policy (None before the fit has set it up)."""
+        return None if self._average_model is None else self._average_model.module
 
     def _ema(
         self, averaged: list[torch.Tensor], current: list[torch.Tensor], num_averaged: torch.Tensor
@@ -159,8 +165,10 @@ class ExportPolicy(Callback):
     folder as an artifact and registers it in the Model Registry.
 
     The registered model is named after the run's ``cage.experiment`` tag (``transport/cage`` ->
-    ``transport.cage``); each version gets the alias ``last``, and ``best`` while its final validation
-    loss is the lowest (MLflow reserves ``latest``: ``models:/<name>/latest`` is the newest version).
+    ``transport.cage``); each version gets the alias ``last``, and ``best`` while its final value of the
+    run's selection metric is the best: the monitor of the run's first ModelCheckpoint that has one (so a
+    run that keeps checkpoints by closed-loop success, `ClosedLoopSuccess`, also registers by it), else
+    ``val/loss`` (MLflow reserves ``latest``: ``models:/<name>/latest`` is the newest version).
 
     Args:
         dirname: name of the export folder inside the run folder.
@@ -205,15 +213,130 @@ class ExportPolicy(Callback):
             name = tracking.registered_model_name(
                 experiment or client.get_experiment(logger.experiment_id).name
             )
-            val_loss = trainer.callback_metrics.get("val/loss")
+            monitor, mode = selection_metric(trainer)
+            score = trainer.callback_metrics.get(monitor)
             version = tracking.register_policy(
-                reference, name, self.dirname, None if val_loss is None else float(val_loss)
+                reference, name, self.dirname, None if score is None else float(score), monitor, mode
             )
             rank_zero_info(f"Registered model {name} version {version} (models:/{name}/{version})")
         rank_zero_info(
             f"MLflow run {reference.run_id} (experiment {reference.experiment_id}) "
             f"at {reference.tracking_uri}"
         )
+
+
+def selection_metric(trainer: pl.Trainer) -> tuple[str, str]:
+    """(monitor, mode) of the run's first ModelCheckpoint that has a monitor; ("val/loss", "min") if none."""
+    for callback in trainer.checkpoint_callbacks:
+        if isinstance(callback, ModelCheckpoint) and callback.monitor:
+            return callback.monitor, callback.mode
+    return "val/loss", "min"
+
+
+class ClosedLoopSuccess(Callback):
+    """Closed-loop success in the simulator every few epochs, as training metrics to keep checkpoints by.
+
+    A validation loss says little about closed-loop success (README: held-out loss did not rank the CPU
+    candidates). Every ``every_n_epochs`` epochs, at the end of the training epoch, rank 0 rolls the policy
+    out (the EMA weights when the run averages them, as `ExportPolicy` exports) for ``trials`` episodes
+    of ``task`` at ``level`` (`cage.evaluation.evaluate_policy`, the same starts and noise every time) and
+    every rank logs:
+
+    - ``eval/<task>/<level>/<stage>``: each stage's success rate (a learning curve in ``mlflow ui``);
+    - ``eval/<task>/<level>/score``: their mean, the stage-wise progress (finer than one stage's rate over a
+      few trials; monitor it to select);
+    - ``eval/<task>/<level>/seconds``: what the evaluation cost.
+
+    ``ModelCheckpoint(monitor="eval/transport/L0/score", mode="max", save_on_train_epoch_end=True)``
+    then keeps the checkpoints that do the task best. Reports go to ``<run folder>/closed_loop/step-<N>``.
+    Only for simulated tasks: real-robot data has no simulator to roll out in.
+
+    Args:
+        task: the simulator task (``cage.sim.TASKS``).
+        every_n_epochs: epochs between two evaluations.
+        trials: episodes per evaluation.
+        level: the level to run (the training scene: L0).
+        levels: the levels file that defines ``level``.
+        seed: evaluation seed; 1, not `cage evaluate`'s 0, so that the final evaluation runs on other
+            starts than the selection did.
+        inference_interval: control steps between two predictions.
+        ensemble_horizon: leading steps of each chunk in the temporal ensemble.
+        max_steps: cut episodes after this many control steps (default: the task's).
+    """
+
+    def __init__(
+        self,
+        task: str,
+        every_n_epochs: int = 5,
+        trials: int = 6,
+        level: str = "L0",
+        levels: str = "default",
+        seed: int = 1,
+        inference_interval: int = 1,
+        ensemble_horizon: int = 12,
+        max_steps: int | None = None,
+    ) -> None:
+        if every_n_epochs < 1 or trials < 1:
+            raise ValueError(f"need every_n_epochs >= 1 and trials >= 1, got {every_n_epochs=} {trials=}")
+        self.task, self.every_n_epochs, self.trials = task, every_n_epochs, trials
+        self.level, self.levels, self.seed = level, levels, seed
+        self.inference_interval, self.ensemble_horizon, self.max_steps = (
+            inference_interval, ensemble_horizon, max_steps,
+        )  # fmt: skip
+
+    @property
+    def prefix(self) -> str:
+        return f"eval/{self.task}/{self.level}"
+
+    def setup(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
+        for callback in trainer.checkpoint_callbacks:
+            every = getattr(callback, "_every_n_epochs", None)
+            if callback.monitor and callback.monitor.startswith(self.prefix) and every != self.every_n_epochs:
+                # On the epochs between two evaluations the metric does not exist, and ModelCheckpoint fails.
+                raise ValueError(
+                    f"ModelCheckpoint(monitor={callback.monitor!r}) checks every {every} epochs, "
+                    f"ClosedLoopSuccess evaluates every {self.every_n_epochs}: give both the same "
+                    "every_n_epochs"
+                )
+
+    def on_train_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        if trainer.sanity_checking or (trainer.current_epoch + 1) % self.every_n_epochs:
+            return
+        metrics = self._evaluate(trainer, pl_module) if trainer.is_global_zero else None
+        metrics = trainer.strategy.broadcast(metrics, src=0)
+        for name, value in metrics.items():  # where ModelCheckpoint reads its monitor
+            pl_module.log(name, value, on_step=False, on_epoch=True, batch_size=1, logger=False)
+        # Recorded at the global step, as `cage curve` and `cage evaluate` record a checkpoint's success.
+        for logger in trainer.loggers if trainer.is_global_zero else ():
+            logger.log_metrics(metrics, step=trainer.global_step)
+
+    def _evaluate(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> dict[str, float]:
+        from cage.evaluation.closed_loop import evaluate_policy
+
+        policy = pl_module
+        for callback in trainer.callbacks:
+            if isinstance(callback, DiffusionEMA) and callback.averaged_module is not None:
+                policy = callback.averaged_module
+                # The average was copied before setup gave the policy its data's manifest (frame sizes).
+                policy.data_manifest = pl_module.data_manifest
+        start = time.perf_counter()
+        results = evaluate_policy(
+            policy, self.task, run_directory(trainer) / "closed_loop" / f"step-{trainer.global_step}",
+            level_names=[self.level], levels=self.levels, trials=self.trials, seed=self.seed,
+            inference_interval=self.inference_interval, ensemble_horizon=self.ensemble_horizon,
+            video=False, max_steps=self.max_steps, name=f"step {trainer.global_step}",
+        )  # fmt: skip
+        seconds = time.perf_counter() - start
+        rates = {stage: float(results["success_rate"][self.level][stage]) for stage in results["stages"]}
+        metrics = {f"{self.prefix}/{stage}": rate for stage, rate in rates.items()}
+        metrics[f"{self.prefix}/score"] = sum(rates.values()) / len(rates)
+        metrics[f"{self.prefix}/seconds"] = seconds
+        rank_zero_info(
+            f"closed loop at step {trainer.global_step}: "
+            + ", ".join(f"{stage} {rate:.2f}" for stage, rate in rates.items())
+            + f" over {self.trials} trials at {self.level} ({seconds:.0f} s)"
+        )
+        return metrics
 
 
 def _run_reference(trainer: pl.Trainer) -> tracking.RunReference | None:

@@ -7,10 +7,17 @@
 - ``cage data synthetic --out DIR --episodes N``: a small synthetic shard set.
 - ``cage data generate --task transport --episodes 50 --out DIR [--workers 2]``: scripted expert
   demonstrations in the simulator's training scene (`cage.data.sources.sim`).
+- ``cage data inspect --shards DIR [--episodes [0,3]] [--policy POLICY] [--out DIR]``: the data's summary
+  (ranges, before and after the normalization), its problems by episode and frame, and pictures of what
+  the network receives (`cage.data.inspect`).
 - ``cage data positions --shards DIR --out FILE [--split train]``: the demonstrations' initial layouts,
   for ``cage evaluate --positions FILE``.
 - ``cage data convert lerobot --root DIR --out DIR --cameras fixed=KEY,in_hand=KEY --state.position ...``:
   a LeRobot dataset folder (v2.1 / v3.0) as shards (`cage.data.sources.lerobot`).
+- ``cage data convert rh20t --root DIR --out DIR [--cameras fixed=SERIAL,in_hand=SERIAL]``: RH20T / CAGE
+  demo folders, filtered, aligned and in metres (`cage.data.sources.rh20t`).
+- ``cage data convert folder --root DIR --out DIR``: a folder of episode folders in the plain layout any rig
+  can write (`cage.data.sources.folder`).
 - ``cage export --ckpt RUN/checkpoints/last.ckpt [--out DIR]``: a training checkpoint as a policy folder
   (`cage.policies.checkpoint`), to evaluate any point of a run.
 - ``cage import official-cage --ckpt PATH --config CONFIG.yaml [--backbone DIR] --out DIR``: a checkpoint
@@ -19,6 +26,9 @@
   evaluation in the simulator, stage-wise success per generalization level (`cage.evaluation`); the
   results are recorded on the policy's MLflow run, at the training step of its weights. POLICY: a
   folder, ``runs:/...`` or ``models:/...``.
+- ``cage evaluate robot positions --task transport --out DIR`` and ``cage evaluate robot score --policy POLICY
+  --task transport --level L1_bg --out DIR``: a real robot's evaluation, test positions drawn beforehand and
+  stages entered by the operator, into the simulator's report format (`cage.evaluation.robot`).
 - ``cage curve --run RUN --task transport [--trials 6]``: the learning curve, closed-loop success of the
   checkpoints a run kept against training steps (`cage.evaluation.curve`), logged on the run.
 - ``cage reliance --ckpt POLICY --shards DIR [--split val]``: how much the policy's denoising loss depends
@@ -27,6 +37,8 @@
 - ``cage replay --policy POLICY --shards DIR [--episodes [0,3]] [--out DIR]``: open-loop replay, the sampled
   chunks on recorded observations against the demonstration and a hold-still chunk, with a check that the
   policy reads its images (`cage.evaluation.replay`).
+- ``cage deploy --policy POLICY --robot sim --task transport``: the deployment runtime (`cage.deploy`): a
+  fixed-rate control loop with the policy in its own process, end to end against the simulator.
 - ``cage study list | run NAME [--preset smoke|cpu|paper] | report NAME``: the experiment registry's
   studies (`cage.study`), as nested MLflow runs, and their tables rebuilt from MLflow.
 """
@@ -47,7 +59,10 @@ EXTRA_COMMANDS = {
     "describe": "parameter counts of the configured policy (offline, meta device)",
     "data": "write data sets: `cage data {synthetic,generate} --out DIR --episodes N` (generate: --task); "
     "`cage data positions --shards DIR --out FILE`: the demonstrations' starts; "
-    "`cage data convert lerobot --root DIR --out DIR --cameras NAME=KEY,... --state.position ...`",
+    "`cage data inspect --shards DIR [--policy POLICY]`: summary, problems and pictures of the inputs; "
+    "`cage data convert lerobot --root DIR --out DIR --cameras NAME=KEY,... --state.position ...`; "
+    "`cage data convert folder --root DIR --out DIR` (a folder per episode: frames, proprio, action); "
+    "`cage data convert rh20t --root DIR --out DIR` (RH20T / CAGE demo folders)",
     "export": "a training checkpoint as a policy folder: `cage export --ckpt RUN/checkpoints/last.ckpt`",
     "import": "a checkpoint of the official CAGE code as a policy folder: "
     "`cage import official-cage --ckpt PATH --config CONFIG.yaml --out DIR`",
@@ -55,6 +70,7 @@ EXTRA_COMMANDS = {
     "curve": "closed-loop success of a run's kept checkpoints: `cage curve --run RUN --task transport`",
     "reliance": "which inputs a policy uses: `cage reliance --ckpt POLICY --shards DIR` (offline)",
     "replay": "open-loop replay on recorded episodes: `cage replay --policy POLICY --shards DIR`",
+    "deploy": "a policy on a robot, inference in its own process: `cage deploy --policy P --robot sim`",
     "study": "registry studies: `cage study list | run NAME [--preset smoke|cpu|paper] | report NAME`",
 }
 
@@ -108,7 +124,12 @@ def _policy_on_meta(folder: Path):
 def data_main(argv: list[str]) -> int:
     from jsonargparse import CLI
 
+    if argv and argv[0] == "inspect":
+        return inspect_main(argv[1:])
+
+    from cage.data.sources.folder import convert_folder
     from cage.data.sources.lerobot import convert_lerobot
+    from cage.data.sources.rh20t import convert_rh20t
     from cage.data.sources.sim import generate
     from cage.data.sources.synthetic import write_synthetic
     from cage.evaluation.positions import demo_positions
@@ -117,11 +138,27 @@ def data_main(argv: list[str]) -> int:
         "synthetic": write_synthetic,
         "generate": generate,
         "positions": demo_positions,
-        "convert": {"lerobot": convert_lerobot},
+        "convert": {"lerobot": convert_lerobot, "folder": convert_folder, "rh20t": convert_rh20t},
     }
     result = CLI(commands, args=argv, as_positional=False)
     if result is not None:
         print(result)
+    return 0
+
+
+def inspect_main(argv: list[str]) -> int:
+    """``cage data inspect --shards DIR [--episodes [0,3]] [--policy POLICY] [--out DIR]``."""
+    from jsonargparse import ArgumentParser
+
+    from cage.data.inspect import format_inspection, inspect_shards
+
+    parser = ArgumentParser(
+        prog="cage data inspect",
+        description="A shard set's summary and problems, and pictures of what the network receives from it.",
+    )
+    parser.add_function_arguments(inspect_shards)
+    document = inspect_shards(**parser.parse_args(argv).as_dict())
+    print(format_inspection(document))
     return 0
 
 
@@ -156,6 +193,9 @@ def import_main(argv: list[str]) -> int:
 def evaluate_main(argv: list[str]) -> int:
     """``cage evaluate --ckpt POLICY --task TASK [--levels default] [--trials 15] [--out DIR] ...``."""
     from jsonargparse import ArgumentParser
+
+    if argv and argv[0] == "robot":
+        return robot_main(argv[1:])
 
     from cage import tracking
     from cage.evaluation import evaluate, format_table
@@ -197,6 +237,90 @@ def evaluate_main(argv: list[str]) -> int:
             f"(metrics eval/{results['task']}/<level>/<stage> at step {step})"
         )
     return 0
+
+
+def robot_main(argv: list[str]) -> int:
+    """``cage evaluate robot positions --task T [--trials 15] [--seed 500] --out DIR`` and
+    ``cage evaluate robot score --policy POLICY --task T --level L [--positions FILE] --out DIR``."""
+    from jsonargparse import ArgumentParser
+
+    from cage import tracking
+    from cage.evaluation import format_table
+    from cage.evaluation.robot import positions_table, robot_positions, score_trials
+
+    if argv and argv[0] == "positions":
+        parser = ArgumentParser(
+            prog="cage evaluate robot positions", description="Test positions, drawn beforehand."
+        )
+        parser.add_function_arguments(robot_positions)
+        options = parser.parse_args(argv[1:]).as_dict()
+        print(positions_table(robot_positions(**options)), end="")
+        print(
+            f"Wrote positions.json, positions.csv and positions.png (the map to place objects by) to "
+            f"{options['out']}"
+        )
+        return 0
+    if not argv or argv[0] != "score":
+        print(robot_main.__doc__.replace("``", ""))
+        return 0 if argv and argv[0] in ("-h", "--help") else 2
+    parser = ArgumentParser(
+        prog="cage evaluate robot score", description="Operator-scored trials of one level."
+    )
+    parser.add_argument(
+        "--policy", required=True, help="the evaluated policy: a folder, runs:/... or models:/..."
+    )
+    parser.add_argument(
+        "--track", type=bool, default=True, help="record the results on the policy's MLflow run"
+    )
+    parser.add_argument(
+        "--tracking_uri", type=str | None, default=None, help="MLflow store of runs:/ and models:/"
+    )
+    parser.add_function_arguments(score_trials, skip={"policy", "policy_info", "stdin", "stdout"})
+    options = parser.parse_args(argv[1:]).as_dict()
+    policy, track, uri = options.pop("policy"), options.pop("track"), options.pop("tracking_uri")
+    with tracking.resolve_policy(policy, uri) as (folder, run):
+        info = {"name": Path(folder).name, "folder": str(Path(folder).resolve())}
+        state = tracking.read_training_state(folder) if track and run is not None else None
+        results = score_trials(_policy_on_meta(Path(folder)), policy_info=info, **options)
+    print(format_table(results))
+    if track and run is not None:
+        step = tracking.log_evaluation(run, results, Path(options["out"]), state)
+        print(f"Logged to MLflow run {run.run_id} at {run.tracking_uri} (step {step})")
+    return 0
+
+
+def deploy_main(argv: list[str]) -> int:
+    """``cage deploy --policy POLICY --robot sim --task transport [--config.hz 10] ...``."""
+    from typing import Literal
+
+    from jsonargparse import ArgumentParser
+
+    from cage import tracking
+    from cage.deploy.runtime import DeployConfig, format_summary
+    from cage.deploy.session import deploy_sim
+
+    parser = ArgumentParser(prog="cage deploy", description="Run a policy on a robot at a fixed rate.")
+    parser.add_argument(
+        "--policy", required=True, help="a policy folder, runs:/<run id>/policy or models:/..."
+    )
+    parser.add_argument("--robot", type=Literal["sim"], default="sim", help="the hardware: sim (cage.sim)")
+    parser.add_argument(
+        "--tracking_uri", type=str | None, default=None, help="MLflow store of runs:/ and models:/"
+    )
+    parser.add_function_arguments(deploy_sim, skip={"policy_folder"})
+    options = parser.parse_args(argv).as_dict()
+    policy, uri = options.pop("policy"), options.pop("tracking_uri")
+    options.pop("robot")
+    if options.get("config") is not None:
+        options["config"] = DeployConfig(**options["config"])
+    with tracking.resolve_policy(policy, uri) as (folder, _):
+        document = deploy_sim(folder, **options)
+    print(format_summary(document["summary"]))
+    print(
+        "stages: " + ", ".join(f"{stage} {'yes' if ok else 'no'}" for stage, ok in document["stages"].items())
+    )
+    print(f"Wrote {document['log_file']}")
+    return 0 if document["summary"]["error"] is None else 1
 
 
 def _run_on_policy(
@@ -294,7 +418,7 @@ def study_main(argv: list[str]) -> int:
 
 # What a user's input can raise: a missing path, a bad shard or level file, an unreachable tracking
 # server, a checkpoint of another policy class. Each of cage's messages names the file and the field.
-USER_ERRORS = (OSError, ValueError, KeyError, TypeError, ImportError)
+USER_ERRORS = (OSError, ValueError, KeyError, TypeError, ImportError, EOFError)
 DEBUG_FLAG, DEBUG_VARIABLE = "--debug", "CAGE_DEBUG"
 
 
@@ -340,6 +464,8 @@ def _dispatch(argv: list[str], from_sys_argv: bool = False) -> int:
         return replay_main(argv[1:])
     if argv and argv[0] == "study":
         return study_main(argv[1:])
+    if argv and argv[0] == "deploy":
+        return deploy_main(argv[1:])
     if not argv or argv[0] in ("-h", "--help"):
         print("cage: train and evaluate visuomotor diffusion policies\n")
         print("  cage {fit,validate,test,predict} --config CONFIG ...   (LightningCLI; `cage fit --help`)")

@@ -30,7 +30,10 @@ TRAINING_STATE = "training.json"  # a policy folder's point of training (global 
 CHECKPOINT_RUN_KEY = "cage_run_reference"  # the run, inside the checkpoints of a tracked fit
 # MLflow reserves the alias "latest" (``models:/<name>/latest`` already means the newest version).
 LAST_ALIAS, BEST_ALIAS = "last", "best"
-VAL_LOSS_TAG = "val_loss"
+# A registered version's selection metric: its name ("val/loss", "eval/transport/L0/score"), its value and
+# whether lower or higher is better.
+MONITOR_TAG, SCORE_TAG, MODE_TAG = "monitor", "score", "mode"
+LEGACY_VAL_LOSS_TAG = "val_loss"
 
 
 class TrackingError(RuntimeError):
@@ -215,34 +218,52 @@ def metric_key(*parts: str) -> str:
 
 
 def register_policy(
-    reference: RunReference, name: str, artifact_path: str = "policy", val_loss: float | None = None
+    reference: RunReference,
+    name: str,
+    artifact_path: str = "policy",
+    score: float | None = None,
+    monitor: str = "val/loss",
+    mode: str = "min",
 ) -> str:
     """Register ``runs:/<run>/<artifact_path>`` as a new version of ``name``; returns the version.
 
-    The version gets the alias ``last``, and ``best`` too when its validation loss is below that of the
-    version holding ``best`` (versions without a validation loss never take ``best`` from one with).
+    The version gets the alias ``last``, and ``best`` too when its ``score`` (the value of ``monitor``)
+    beats that of the version holding ``best``: lower for ``mode="min"``, higher for "max". A version
+    without a score never takes ``best`` from one with; one selected by another monitor than the holder's
+    takes it (the newer criterion wins).
     """
     from mlflow.exceptions import MlflowException
 
+    if mode not in ("min", "max"):
+        raise ValueError(f"mode must be 'min' or 'max', got {mode!r}")
     client = reference.client()
     try:
         client.get_registered_model(name)
     except MlflowException:
         client.create_registered_model(name, description="cage policies (exported policy folders)")
-    tags = {VAL_LOSS_TAG: repr(float(val_loss))} if val_loss is not None else {}
+    tags = {MONITOR_TAG: monitor, MODE_TAG: mode}
+    if score is not None:
+        tags[SCORE_TAG] = repr(float(score))
     version = client.create_model_version(
         name, source=f"runs:/{reference.run_id}/{artifact_path}", run_id=reference.run_id, tags=tags
     ).version
     client.set_registered_model_alias(name, LAST_ALIAS, version)
     try:
-        best = client.get_model_version_by_alias(name, BEST_ALIAS)
-        best_loss = float(best.tags.get(VAL_LOSS_TAG, "inf"))
+        best = client.get_model_version_by_alias(name, BEST_ALIAS).tags
     except MlflowException:
         best = None
-        best_loss = float("inf")
-    if best is None or (val_loss is not None and val_loss < best_loss):
+    if best is None or (score is not None and _beats(float(score), monitor, mode, best)):
         client.set_registered_model_alias(name, BEST_ALIAS, version)
     return str(version)
+
+
+def _beats(score: float, monitor: str, mode: str, best: dict[str, str]) -> bool:
+    """Whether a version with ``score`` of ``monitor`` beats the tags of the version holding ``best``."""
+    held = best.get(SCORE_TAG, best.get(LEGACY_VAL_LOSS_TAG))  # versions registered before the monitor tags
+    if best.get(MONITOR_TAG, "val/loss") != monitor or held is None:
+        return True
+    held = float(held)
+    return score < held if mode == "min" else score > held
 
 
 @contextmanager
@@ -258,19 +279,42 @@ def resolve_policy(ckpt: str, tracking_uri: str | None = None) -> Iterator[tuple
         yield folder, read_run_reference(folder) if folder.is_dir() else None
         return
     import mlflow
+    from mlflow import MlflowClient
 
     uri = tracking_uri or default_tracking_uri()
     check_tracking_uri(uri)
     with tempfile.TemporaryDirectory(prefix="cage-policy-") as tmp:
         try:
+            # A model version is looked up in ``uri``'s registry here: MLflow would resolve "models:/" in
+            # the process's global registry, whichever store a logger last pointed it at.
+            source = (
+                _model_source(MlflowClient(uri, registry_uri=uri), ckpt)
+                if ckpt.startswith("models:/")
+                else ckpt
+            )
             folder = Path(
-                mlflow.artifacts.download_artifacts(artifact_uri=ckpt, dst_path=tmp, tracking_uri=uri)
+                mlflow.artifacts.download_artifacts(artifact_uri=source, dst_path=tmp, tracking_uri=uri)
             )
         except Exception as error:  # MLflow raises several types for a missing run, model or alias
             raise TrackingError(f"cannot download policy {ckpt} from {uri}: {error}") from None
         recorded = read_run_reference(folder)
         # The run lives in the store the policy was just downloaded from, whatever URI it was logged with.
         yield folder, RunReference(uri, recorded.run_id, recorded.experiment_id) if recorded else None
+
+
+def _model_source(client: Any, ckpt: str) -> str:
+    """The ``runs:/`` source of ``models:/<name>@<alias>``, ``models:/<name>/<version>`` or ``.../latest``."""
+    spec = ckpt.removeprefix("models:/")
+    if "@" in spec:
+        name, alias = spec.split("@", 1)
+        return client.get_model_version_by_alias(name, alias).source
+    name, _, version = spec.rpartition("/")
+    if version == "latest":
+        versions = client.search_model_versions(f"name = '{name}'")
+        if not versions:
+            raise ValueError(f"registered model {name!r} has no versions")
+        return max(versions, key=lambda v: int(v.version)).source
+    return client.get_model_version(name, version).source
 
 
 # Evaluation results --------------------------------------------------------------------------------

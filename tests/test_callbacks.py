@@ -1,12 +1,15 @@
-"""EMA with Diffusion Policy's warm-up."""
+"""EMA with Diffusion Policy's warm-up; ClosedLoopSuccess's settings (its fit: tests/test_tracking.py)."""
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import pytest
 import torch
+from lightning.pytorch.callbacks import ModelCheckpoint
 from torch.optim.swa_utils import AveragedModel
 
-from cage.callbacks import DiffusionEMA
+from cage.callbacks import ClosedLoopSuccess, DiffusionEMA
 
 
 def dp_decay(optimization_step: int, power: float = 0.75, inv_gamma: float = 1.0, max_value: float = 0.9999):
@@ -50,3 +53,15 @@ def test_average_follows_diffusion_policy_over_updates() -> None:
 def test_bad_decay_bounds() -> None:
     with pytest.raises(ValueError, match="max_decay"):
         DiffusionEMA(max_decay=1.0)
+
+
+def test_a_success_checkpoint_on_another_cadence_than_the_evaluations_is_refused() -> None:
+    callback = ClosedLoopSuccess("transport", every_n_epochs=5)
+    aligned = ModelCheckpoint(monitor="eval/transport/L0/score", mode="max", every_n_epochs=5)
+    by_loss = ModelCheckpoint(monitor="val/loss", every_n_epochs=1)
+    callback.setup(SimpleNamespace(checkpoint_callbacks=[aligned, by_loss]), None, "fit")
+    off = ModelCheckpoint(monitor="eval/transport/L0/drop", mode="max", every_n_epochs=1)
+    with pytest.raises(ValueError, match="checks every 1 epochs, ClosedLoopSuccess evaluates every 5"):
+        callback.setup(SimpleNamespace(checkpoint_callbacks=[off]), None, "fit")
+    with pytest.raises(ValueError, match="every_n_epochs >= 1 and trials >= 1"):
+        ClosedLoopSuccess("transport", trials=0)

@@ -6,15 +6,17 @@ import json
 import socket
 from pathlib import Path
 
+import mlflow
 import pytest
 import torch
+import yaml
 from mlflow import MlflowClient
 
 from cage import tracking
 from cage.cli import main
 from cage.policies import DiffusionPolicy
 from cage.policies.checkpoint import export_checkpoint
-from tests.conftest import TINY, TRANSPORT
+from tests.conftest import ROOT, TINY, TRANSPORT
 
 
 def logger_arg(uri: str, experiment: str) -> str:
@@ -78,32 +80,97 @@ def test_exported_policy_is_registered_with_last_and_best_aliases(tracked_fit: d
         assert version.run_id == tracked_fit["run_id"]
         assert version.source == f"runs:/{tracked_fit['run_id']}/policy"
     val_loss = client.get_run(tracked_fit["run_id"]).data.metrics["val/loss"]
-    assert float(version.tags[tracking.VAL_LOSS_TAG]) == pytest.approx(val_loss)
+    assert version.tags[tracking.MONITOR_TAG] == "val/loss" and version.tags[tracking.MODE_TAG] == "min"
+    assert float(version.tags[tracking.SCORE_TAG]) == pytest.approx(val_loss)
 
 
-def test_best_alias_follows_the_lowest_validation_loss(tmp_path: Path) -> None:
+def test_best_alias_follows_the_best_score_of_its_monitor(tmp_path: Path) -> None:
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     client = MlflowClient(uri)
     experiment = client.create_experiment("aliases")
     (tmp_path / "policy").mkdir()
     (tmp_path / "policy" / "config.json").write_text("{}")
     best = []
-    for loss in (0.5, 0.7, 0.3, None):
+    registrations = [
+        dict(score=0.5),
+        dict(score=0.7),
+        dict(score=0.3),
+        dict(score=None),
+        # Selected by closed-loop success: takes best from the loss-selected ones, then keeps the highest.
+        dict(score=0.2, monitor="eval/transport/L0/score", mode="max"),
+        dict(score=0.5, monitor="eval/transport/L0/score", mode="max"),
+        dict(score=0.4, monitor="eval/transport/L0/score", mode="max"),
+    ]
+    for kwargs in registrations:
         run_id = client.create_run(experiment).info.run_id
         client.log_artifacts(run_id, str(tmp_path / "policy"), artifact_path="policy")
-        version = tracking.register_policy(tracking.RunReference(uri, run_id), "m", val_loss=loss)
+        version = tracking.register_policy(tracking.RunReference(uri, run_id), "m", **kwargs)
         best.append(str(client.get_model_version_by_alias("m", tracking.BEST_ALIAS).version))
         assert str(client.get_model_version_by_alias("m", tracking.LAST_ALIAS).version) == version
-    assert best == ["1", "1", "3", "3"]
+    assert best == ["1", "1", "3", "3", "5", "6", "6"]
+    with pytest.raises(ValueError, match="mode must be 'min' or 'max'"):
+        tracking.register_policy(tracking.RunReference(uri, run_id), "m", score=1.0, mode="maximum")
+
+
+def test_closed_loop_success_is_a_training_metric_checkpoints_and_the_registry_select_by(
+    synthetic_shards: Path, tmp_path: Path
+) -> None:
+    """`ClosedLoopSuccess` inside a small fit: its metric reaches ModelCheckpoint's monitor, MLflow's
+    history and the registered version's best alias."""
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    monitor = "eval/transport/L0/score"
+    # The shipped selection config, with an evaluation every epoch of 1 trial of 3 control steps.
+    callbacks = yaml.safe_load((ROOT / "experiments" / "selection" / "closed_loop.yaml").read_text())
+    callbacks = callbacks["trainer"]["callbacks"]
+    (closed_loop,) = [c for c in callbacks if c["class_path"].endswith("ClosedLoopSuccess")]
+    assert callbacks[0]["init_args"]["every_n_epochs"] == closed_loop["init_args"]["every_n_epochs"]
+    closed_loop["init_args"].update(every_n_epochs=1, trials=1, max_steps=3)
+    callbacks[0]["init_args"]["every_n_epochs"] = 1
+    code = main(
+        ["fit", "--config", TRANSPORT, "--config", TINY, "--data.shards", str(synthetic_shards),
+         "--trainer.max_epochs", "2", "--trainer.limit_train_batches", "2",
+         "--trainer.limit_val_batches", "1",
+         "--trainer.callbacks", json.dumps(callbacks), "--trainer.default_root_dir", str(tmp_path / "runs"),
+         "--trainer.logger", logger_arg(uri, "transport/closed-loop")]
+    )  # fmt: skip
+    assert code == 0
+    (run_dir,) = list((tmp_path / "runs").glob("*/*/"))
+    steps = sorted(int(p.name.split("-")[1]) for p in (run_dir / "closed_loop").glob("step-*"))
+    assert steps == [2, 4] and (run_dir / "closed_loop" / "step-4" / "results.json").is_file()
+    kept = sorted((run_dir / "checkpoints").glob("success-*.ckpt"))
+    assert [p.name for p in kept] == ["success-epoch=0.ckpt", "success-epoch=1.ckpt"]  # the top 3 of 2
+    state = torch.load(kept[-1], map_location="cpu", weights_only=True)["callbacks"]
+    (checkpointing,) = [v for k, v in state.items() if k.startswith("ModelCheckpoint") and monitor in k]
+    assert (
+        checkpointing["best_model_score"] is not None
+        and 0.0 <= float(checkpointing["best_model_score"]) <= 1.0
+    )
+    client = MlflowClient(uri)
+    reference = tracking.read_run_reference(run_dir / "policy")
+    history = client.get_metric_history(reference.run_id, monitor)
+    assert [m.step for m in history] == [2, 4]
+    for name in ("reach", "grasp", "drop", "seconds"):
+        assert client.get_metric_history(reference.run_id, f"eval/transport/L0/{name}"), name
+    version = client.get_model_version_by_alias(
+        tracking.registered_model_name("transport/closed-loop"), "best"
+    )
+    assert version.tags[tracking.MONITOR_TAG] == monitor and version.tags[tracking.MODE_TAG] == "max"
+    assert float(version.tags[tracking.SCORE_TAG]) == pytest.approx(history[-1].value)
 
 
 def test_evaluate_records_results_on_the_policy_run(tracked_fit: dict, tmp_path: Path, capsys) -> None:
-    """`cage evaluate --ckpt models:/...@best` downloads the policy and logs onto the run that trained it."""
-    code = main(
-        ["evaluate", "--ckpt", "models:/transport.tiny@best", "--tracking_uri", tracked_fit["uri"],
-         "--task", "transport", "--trials", "1", "--max_steps", "4", "--level_names", "[L0, L2]",
-         "--video", "false", "--out", str(tmp_path / "evaluation")]
-    )  # fmt: skip
+    """`cage evaluate --ckpt models:/...@best` downloads the policy and logs onto the run that trained it,
+    from the store ``--tracking_uri`` names even when the process's global MLflow store is another."""
+    previous = mlflow.get_tracking_uri()
+    mlflow.set_tracking_uri(f"sqlite:///{tmp_path / 'another.db'}")  # as a logger of another fit leaves it
+    try:
+        code = main(
+            ["evaluate", "--ckpt", "models:/transport.tiny@best", "--tracking_uri", tracked_fit["uri"],
+             "--task", "transport", "--trials", "1", "--max_steps", "4", "--level_names", "[L0, L2]",
+             "--video", "false", "--out", str(tmp_path / "evaluation")]
+        )  # fmt: skip
+    finally:
+        mlflow.set_tracking_uri(previous)
     assert code == 0
     client = MlflowClient(tracked_fit["uri"])
     run = client.get_run(tracked_fit["run_id"])

@@ -1,7 +1,8 @@
 """Closed-loop evaluation: rollouts in the simulator across generalization levels, and their report.
 
 - `evaluate`: a policy folder x a task x every level of a levels file -> ``results.json`` (stage-wise
-  success per level), CSV, plots, videos and the evaluation positions.
+  success per level), CSV, plots, videos and the evaluation positions; `evaluate_policy`, the same for
+  a policy in memory (`cage.callbacks.ClosedLoopSuccess` evaluates the one being trained).
 - `TemporalEnsemble`: the ACT-style ensemble of overlapping action chunks (shared with the real-robot
   runtime).
 - `generate_positions`: seeded, stratified initial object poses, the same for every policy.
@@ -12,7 +13,7 @@
 """
 
 from cage.evaluation.artifacts import format_table
-from cage.evaluation.closed_loop import evaluate, run_evaluation
+from cage.evaluation.closed_loop import evaluate, evaluate_policy, run_evaluation
 from cage.evaluation.control import ObservationHistory, PostProcess
 from cage.evaluation.ensemble import TemporalEnsemble
 from cage.evaluation.positions import generate_positions, load_positions, positions_document
@@ -26,6 +27,7 @@ __all__ = [
     "TemporalEnsemble",
     "TrialRecord",
     "evaluate",
+    "evaluate_policy",
     "format_table",
     "generate_positions",
     "load_positions",

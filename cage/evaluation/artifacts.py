@@ -19,7 +19,10 @@ CONTROL_HZ = 10  # the simulator's control rate (one env.step = 0.1 s)
 
 
 def write_report(
-    out: Path, results: dict[str, Any], positions: Mapping[str, Any], videos: Mapping[str, tuple[bytes, str]]
+    out: Path,
+    results: dict[str, Any],
+    positions: Mapping[str, Any] | None,
+    videos: Mapping[str, tuple[bytes, str]],
 ) -> None:
     """Write every artifact atomically, ``results.json`` last (its presence means a complete report)."""
     out.mkdir(parents=True, exist_ok=True)
@@ -28,8 +31,12 @@ def write_report(
         (out / "videos").mkdir(exist_ok=True)
         write_atomic(out / relative, data)
         results["artifacts"]["videos"][level] = relative
-    write_atomic(out / "positions.json", to_json(positions).encode())
-    write_atomic(out / "positions.png", plots.plot_positions(positions))
+    if positions is not None:
+        write_atomic(out / "positions.json", to_json(positions).encode())
+        write_atomic(out / "positions.png", plots.plot_positions(positions))
+    else:  # an operator-scored evaluation without a positions file
+        for key in ("positions", "positions_plot"):
+            results["artifacts"].pop(key)
     write_atomic(out / "results.csv", results_csv(results).encode())
     write_atomic(out / "results.png", plots.plot_results(results))
     write_atomic(out / "results.json", (json.dumps(results, indent=2) + "\n").encode())

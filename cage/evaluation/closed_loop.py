@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -86,57 +87,108 @@ def evaluate(
         ValueError: an unknown task or level, a positions file of another task or with too few
             layouts, or a bad setting; nothing has run or been written then.
     """
-    sim = _import_sim()
-    if task not in sim.TASKS:
-        raise ValueError(f"unknown task {task!r}; cage.sim provides {list(sim.TASKS)}")
-    level_table = select_levels(sim.load_levels(levels), level_names, source=str(levels))
-    spec = sim.task_spec(task)
-    layouts = None
-    if positions is not None:
-        layouts = load_positions(positions)
-        check_positions(layouts, spec, trials, where=str(positions))
-        layouts = {**layouts, "n": trials, "positions": layouts["positions"][:trials]}
-    config = RolloutConfig(  # validates before the policy loads
-        max_steps=spec.max_steps if max_steps is None else max_steps,
-        inference_interval=inference_interval,
-        ensemble_horizon=ensemble_horizon,
-    )
-
+    # Checked before the policy loads: a bad task, level or setting fails fast.
+    setup = _SimSetup.make(task, levels, level_names, trials, positions, max_steps, inference_interval,
+                           ensemble_horizon)  # fmt: skip
     from cage.policies import DiffusionPolicy
 
     policy = DiffusionPolicy.from_pretrained(policy_folder, map_location=device)
-    # Frames as training saw them: rendered at the recorded size, through the shards' JPEG codec.
-    manifest = policy.data_manifest or {}
-    size = image_size or recorded_image_size(manifest, policy.cameras) or policy.resize_size
-    quality = manifest.get("jpeg_quality")
     out = Path(out) if out is not None else Path("outputs") / "evaluation" / Path(policy_folder).name / task
-
-    def make_env(level: Any) -> Env:
-        env = sim.TabletopEnv(task=task, level=level, image_size=size, seed=seed)
-        return env if quality is None else RecordedFrames(env, quality)
-
-    return run_evaluation(
-        policy,
-        spec,
-        level_table,
-        make_env,
-        out,
-        trials=trials,
-        seed=seed,
-        config=config,
-        video=video,
-        batch_size=batch_size,
-        positions=layouts,
-        settings={
-            "levels_file": str(levels),
-            "image_size": size,
-            "jpeg_quality": quality,
-            "device": device,
-            "out": str(out),
-            "positions_file": None if positions is None else str(positions),
-        },
+    return setup.run(
+        policy, out, trials, seed, video, batch_size, image_size, device,
         policy_info={"name": Path(policy_folder).name, "folder": str(Path(policy_folder).resolve())},
-    )
+    )  # fmt: skip
+
+
+def evaluate_policy(
+    policy: Any,
+    task: str,
+    out: str | Path,
+    level_names: Sequence[str] | str | None = None,
+    levels: str = "default",
+    trials: int = 15,
+    seed: int = 0,
+    inference_interval: int = 4,
+    ensemble_horizon: int = 12,
+    video: bool = True,
+    max_steps: int | None = None,
+    image_size: int | None = None,
+    batch_size: int | None = None,
+    name: str = "policy",
+) -> dict[str, Any]:
+    """`evaluate` for a policy in memory (a `DiffusionPolicy` being trained, say); the same arguments.
+
+    The policy is put in eval mode for the rollouts and left in the mode it was in.
+    """
+    setup = _SimSetup.make(task, levels, level_names, trials, None, max_steps, inference_interval,
+                           ensemble_horizon)  # fmt: skip
+    was_training = policy.training
+    policy.eval()
+    try:
+        return setup.run(
+            policy, Path(out), trials, seed, video, batch_size, image_size, str(policy.device),
+            policy_info={"name": name},
+        )  # fmt: skip
+    finally:
+        policy.train(was_training)
+
+
+@dataclass(frozen=True)
+class _SimSetup:
+    """What an evaluation in cage.sim needs besides the policy, checked before it loads."""
+
+    sim: Any
+    task: str
+    levels_file: str
+    level_table: dict[str, Any]
+    spec: Any
+    config: RolloutConfig
+    layouts: dict[str, Any] | None
+    positions_file: str | None
+
+    @classmethod
+    def make(
+        cls, task, levels, level_names, trials, positions, max_steps, inference_interval, ensemble_horizon
+    ) -> _SimSetup:
+        sim = _import_sim()
+        if task not in sim.TASKS:
+            raise ValueError(f"unknown task {task!r}; cage.sim provides {list(sim.TASKS)}")
+        level_table = select_levels(sim.load_levels(levels), level_names, source=str(levels))
+        spec = sim.task_spec(task)
+        layouts = None
+        if positions is not None:
+            layouts = load_positions(positions)
+            check_positions(layouts, spec, trials, where=str(positions))
+            layouts = {**layouts, "n": trials, "positions": layouts["positions"][:trials]}
+        config = RolloutConfig(
+            max_steps=spec.max_steps if max_steps is None else max_steps,
+            inference_interval=inference_interval,
+            ensemble_horizon=ensemble_horizon,
+        )
+        positions_file = None if positions is None else str(positions)
+        return cls(sim, task, str(levels), level_table, spec, config, layouts, positions_file)
+
+    def run(
+        self, policy, out, trials, seed, video, batch_size, image_size, device, policy_info
+    ) -> dict[str, Any]:
+        # Frames as training saw them: rendered at the recorded size, through the shards' JPEG codec.
+        manifest = policy.data_manifest or {}
+        size = image_size or recorded_image_size(manifest, policy.cameras) or policy.resize_size
+        quality = manifest.get("jpeg_quality")
+
+        def make_env(level: Any) -> Env:
+            env = self.sim.TabletopEnv(task=self.task, level=level, image_size=size, seed=seed)
+            return env if quality is None else RecordedFrames(env, quality)
+
+        return run_evaluation(
+            policy, self.spec, self.level_table, make_env, out, trials=trials, seed=seed, config=self.config,
+            video=video, batch_size=batch_size, positions=self.layouts,
+            settings={
+                "levels_file": self.levels_file, "image_size": size, "jpeg_quality": quality,
+                "device": device, "out": str(out), "positions_file": self.positions_file,
+            },
+            policy_info=policy_info,
+        )  # fmt: skip
 
 
 def run_evaluation(

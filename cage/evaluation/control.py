@@ -70,14 +70,23 @@ class PostProcess:
         codec = getattr(policy, "action_codec", None)
         if codec is None:
             return cls()
-        if getattr(getattr(policy, "data_spec", None), "action_frame", None) is not None:
+        action_frame = getattr(getattr(policy, "data_spec", None), "action_frame", None)
+        return cls.for_bounds(codec.bounds(), action_frame, getattr(policy, "data_manifest", None))
+
+    @classmethod
+    def for_bounds(
+        cls,
+        bounds: Mapping[str, Any],
+        action_frame: str | None = None,
+        manifest: Mapping[str, Any] | None = None,
+    ) -> PostProcess:
+        """`for_policy` from a policy folder's ``normalizer.json`` bounds (and ``manifest.json``)."""
+        if action_frame is not None:
             # That box is in a camera's frame (RISE-lite), commands are in the robot's: clip to the
             # robot-frame box around the training data's poses (the data module's default box).
-            manifest = getattr(policy, "data_manifest", None)
             if not manifest or "stats" not in manifest:
                 return cls()
             return cls(*(_micrometres(corner) for corner in demonstration_box(manifest)))
-        bounds = codec.bounds()
         return cls(_micrometres(bounds["workspace_low"]), _micrometres(bounds["workspace_high"]))
 
     def __call__(self, action: np.ndarray) -> np.ndarray:

@@ -7,7 +7,6 @@ state or needs a display. Each function returns PNG bytes (the caller writes the
 
 from __future__ import annotations
 
-import io
 import math
 from collections.abc import Mapping
 from typing import Any
@@ -16,6 +15,8 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Rectangle
+
+from cage.utils import figure_png
 
 STAGE_COLORS = ("#4c72b0", "#dd8452", "#55a868", "#c44e52", "#8172b3")
 
@@ -67,7 +68,7 @@ def plot_results(results: Mapping[str, Any]) -> bytes:
         ax.set_title("task completion")
         ax.legend(ncols=len(extras), loc="upper center", fontsize=8, frameon=False)
         ax.grid(axis="y", alpha=0.3)
-    return _png(figure)
+    return figure_png(figure)
 
 
 def plot_positions(document: Mapping[str, Any]) -> bytes:
@@ -91,7 +92,7 @@ def plot_positions(document: Mapping[str, Any]) -> bytes:
         _draw_layout(ax, document, positions, labels=True)
         ax.set(xlabel="x (m), robot base frame", ylabel="y (m)", title=title)
         ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
-        return _png(figure)
+        return figure_png(figure)
     columns = min(5, len(positions))
     rows = math.ceil(len(positions) / columns)
     figure = Figure(figsize=(2.2 * columns, 2.4 * rows + 0.6), layout="constrained")
@@ -107,7 +108,7 @@ def plot_positions(document: Mapping[str, Any]) -> bytes:
     figure.suptitle(title, fontsize=10)
     handles, labels = axes[0].get_legend_handles_labels()
     figure.legend(handles, labels, loc="outside lower center", ncols=len(objects), fontsize=8, frameon=False)
-    return _png(figure)
+    return figure_png(figure)
 
 
 def plot_curve(document: Mapping[str, Any]) -> bytes:
@@ -127,7 +128,7 @@ def plot_curve(document: Mapping[str, Any]) -> bytes:
     ax.set_title(f"{document['task']}: {document['trials']} trials per checkpoint")
     ax.grid(alpha=0.3)
     ax.legend(loc="upper left")
-    return _png(figure)
+    return figure_png(figure)
 
 
 def plot_replay(replay: Any, title: str, every: int = 4) -> bytes:
@@ -156,7 +157,7 @@ def plot_replay(replay: Any, title: str, every: int = 4) -> bytes:
         f"{title}: chunks {replay.xyz_error * 100:.1f} cm from the demonstration, holding still "
         f"{replay.hold_error * 100:.1f} cm"
     )
-    return _png(figure)
+    return figure_png(figure)
 
 
 def _draw_layout(ax: Any, document: Mapping[str, Any], positions: list[dict], labels: bool) -> None:
@@ -199,9 +200,3 @@ def _extra_metrics(results: Mapping[str, Any]) -> list[tuple[str, list[float | N
 
 def _color(index: int) -> str:
     return STAGE_COLORS[index % len(STAGE_COLORS)]
-
-
-def _png(figure: Figure) -> bytes:
-    buffer = io.BytesIO()
-    figure.savefig(buffer, format="png", dpi=120)
-    return buffer.getvalue()

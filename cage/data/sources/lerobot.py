@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import json
 import os
-import sys
 from collections.abc import Iterator, Mapping
 from dataclasses import asdict
 from pathlib import Path
@@ -30,6 +29,7 @@ import numpy as np
 
 from cage.data.episode import CAMERA_NAME, Episode
 from cage.data.sources.poses import PoseMapping
+from cage.data.sources.report import write_converted, write_report
 from cage.utils import progress_bar
 
 V2_VERSIONS, V3_VERSIONS = ("v2.0", "v2.1"), ("v3.0",)
@@ -39,8 +39,6 @@ DEFAULT_PATHS = {  # (data_path, video_path) where info.json has none
     "v3": ("data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
            "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"),
 }  # fmt: skip
-REPORT_NAME = "conversion.json"
-MAX_PRINTED_DROPS = 20
 _SLACK = 1e-6  # seconds: float32 timestamps and rational pts times round differently
 
 
@@ -188,7 +186,8 @@ class LeRobotSource:
     def episodes(self, indices: list[int] | None = None, strict: bool = False) -> Iterator[Episode]:
         """The convertible episodes in index order; the others go to ``self.dropped`` (raised if strict)."""
         selected = self.select(indices)
-        self.kept, self.dropped = [], []
+        self.kept.clear()  # in place: a caller may hold these lists while the stream runs
+        self.dropped.clear()
         bar = progress_bar(total=len(selected), desc="converting lerobot episodes", unit="episode")
         try:
             for index in selected:
@@ -361,34 +360,18 @@ def convert_lerobot(
         Path of the manifest. Dropped episodes and their reasons are printed and written, with the
         mapping and the LeRobot index of every shard episode, to ``conversion.json`` beside it.
     """
-    from cage.data.shards import write_shards
-
     source = LeRobotSource(root, cameras, state, action, state_key, action_key)
     selected = source.select(episodes)
     stream = source.episodes(selected, strict)
-    try:
-        manifest = write_shards(
-            stream, Path(out), episodes_per_shard, source.fps, progress=False, overwrite=overwrite
-        )
-    except ValueError as exc:
-        if source.kept or not source.dropped:
-            raise
-        first = source.dropped[0]
-        raise ValueError(
-            f"{source.root}: none of the {len(selected)} episodes could be converted; "
-            f"episode {first['episode_index']}: {first['reason']}"
-        ) from exc
+    manifest = write_converted(
+        stream, out, source.fps, episodes_per_shard, overwrite, source.kept, source.dropped, "episode_index",
+        source.root,
+    )  # fmt: skip
     report = {"source": "lerobot", "root": str(source.root.resolve()), "codebase_version": source.version}
     report.update(fps=source.fps, cameras=source.cameras, state_key=state_key, state=asdict(source.state))
     report.update(action_key=action_key, action=asdict(source.action), dropped=source.dropped)
     report["episodes"] = [{"index": i, "episode_index": e} for i, e in enumerate(source.kept)]
-    path, staged = manifest.parent / REPORT_NAME, manifest.parent / f".{REPORT_NAME}.tmp"
-    staged.write_text(json.dumps(report, indent=2))
-    os.replace(staged, path)  # a reader never sees half a report
-    if source.dropped:
-        print(f"dropped {len(source.dropped)} of {len(selected)} episodes (see {path}):", file=sys.stderr)
-        for entry in source.dropped[:MAX_PRINTED_DROPS]:
-            print(f"  episode {entry['episode_index']}: {entry['reason']}", file=sys.stderr)
+    write_report(manifest, report, "episode_index", len(selected))
     return str(manifest)
 
 

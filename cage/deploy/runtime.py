@@ -1,0 +1,317 @@
+"""The control loop on a robot: a fixed rate, the policy in its own process, and what keeps it safe.
+
+Per tick (10 Hz by default), as the official deployment (``eval.py``) runs it:
+
+1. observe (cameras, TCP, width) and append to the T_o history (initialised by repeating the first frame);
+2. every ``inference_interval`` ticks, hand the history to the inference process without waiting for it
+   (one request at a time; a tick that finds the previous one still running skips its request);
+3. collect any chunk that has arrived into the temporal ensemble, at the tick it was requested for;
+4. command the ensembled, post-processed pose (workspace box, minimum z, width threshold) and width.
+
+Safety: while a prediction is outstanding for longer than ``deadline_s``, or no chunk covers the tick,
+the arm holds its pose instead of replaying stale actions (counted); a pose outside the workspace box is
+clipped (counted); Ctrl-C, or an inference process that dies or fails, holds and then stops the arm and
+gripper, and the error is reported. Every prediction's latency and every tick's period go to the log.
+"""
+
+from __future__ import annotations
+
+import queue
+import time
+import traceback
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cage.deploy.hardware import Camera, Gripper, Robot, observe
+from cage.evaluation.control import ObservationHistory, PostProcess
+from cage.evaluation.ensemble import TemporalEnsemble
+
+READY_ROT6D = (-1.0, 0.0, 0.0, 0.0, 1.0, 0.0)  # the official ready pose's R = diag(-1, 1, -1)
+
+
+class InferenceError(RuntimeError):
+    """The inference process died or failed; the message carries its traceback."""
+
+
+@dataclass(frozen=True)
+class DeployConfig:
+    """How the loop runs (defaults: the official deployment, ``eval.py``).
+
+    Args:
+        hz: control rate.
+        inference_interval: ticks between two prediction requests.
+        ensemble_horizon: leading steps of each chunk that enter the temporal ensemble.
+        ensemble_k: ensemble coefficients (translation, rotation, width).
+        max_steps: ticks before the session ends.
+        deadline_s: a prediction outstanding for longer holds the arm (the official budget at 10 Hz and a
+            prediction every 4 ticks: 0.4 s).
+        ready_pose: (9,) pose the arm moves to before the first observation (official: xyz (0.4, 0, 0.22),
+            the tool pointing down), or None to start where it is.
+        ready_width: the gripper's opening there, metres.
+        ready_ticks: ticks spent commanding the ready pose.
+    """
+
+    hz: float = 10.0
+    inference_interval: int = 4
+    ensemble_horizon: int = 12
+    ensemble_k: tuple[float | None, float | None, float | None] = (0.05, 0.05, -0.1)
+    max_steps: int = 1000
+    deadline_s: float = 0.4
+    ready_pose: tuple[float, ...] | None = (0.4, 0.0, 0.22, *READY_ROT6D)
+    ready_width: float = 0.08
+    ready_ticks: int = 10
+
+    def __post_init__(self) -> None:
+        if not (self.hz > 0 and self.deadline_s > 0 and self.max_steps >= 1):
+            raise ValueError(f"need hz > 0, deadline_s > 0, max_steps >= 1: got {self}")
+        if not 1 <= self.inference_interval <= self.ensemble_horizon:
+            raise ValueError(
+                f"need 1 <= inference_interval <= ensemble_horizon, got {self.inference_interval=} "
+                f"{self.ensemble_horizon=}"
+            )
+
+
+@dataclass
+class DeployLog:
+    """What a session did and how long it took; `summary` is what is printed at the end."""
+
+    predictions: list[dict[str, float]] = field(default_factory=list)  # step, latency_s
+    periods_s: list[float] = field(default_factory=list)
+    holds: int = 0  # ticks the arm held: no chunk yet, or a prediction past its deadline
+    late: int = 0  # ticks with a prediction outstanding past the deadline
+    skipped_requests: int = 0  # requests not made: the previous prediction was still running
+    clipped: int = 0  # commands the workspace box or the minimum z changed
+    steps: int = 0
+    stopped_by: str = "max_steps"
+    error: str | None = None
+
+    def summary(self, config: DeployConfig) -> dict[str, Any]:
+        latency = np.array([p["latency_s"] for p in self.predictions] or [np.nan])
+        periods = np.array(self.periods_s or [np.nan])
+        return {
+            "steps": self.steps, "stopped_by": self.stopped_by, "predictions": len(self.predictions),
+            "latency_s": {"mean": _f(latency.mean()), "p50": _f(np.median(latency)),
+                          "p95": _f(np.percentile(latency, 95)), "max": _f(latency.max())},
+            "period_s": {"target": 1.0 / config.hz, "mean": _f(periods.mean()),
+                         "jitter_std": _f(periods.std()), "max": _f(periods.max())},
+            "holds": self.holds, "late": self.late, "skipped_requests": self.skipped_requests,
+            "clipped": self.clipped, "error": self.error,
+        }  # fmt: skip
+
+    def to_json(self, config: DeployConfig) -> dict[str, Any]:
+        return {"config": asdict(config), "summary": self.summary(config), **asdict(self)}
+
+
+class InferenceProcess:
+    """A policy folder's `predict_action` in a process of its own, fed and read without blocking.
+
+    Args:
+        policy_folder: a folder written by ``DiffusionPolicy.save_pretrained``.
+        device: torch device of the policy.
+        threads: torch threads of the process.
+        start_timeout_s: how long loading the policy may take.
+    """
+
+    def __init__(
+        self, policy_folder: str | Path, device: str = "cpu", threads: int = 1, start_timeout_s: float = 300.0
+    ):
+        import torch.multiprocessing as mp
+
+        context = mp.get_context("spawn")  # no fork of a process holding threads, a renderer or CUDA
+        self.requests, self.results = context.Queue(maxsize=1), context.Queue()
+        self.process = context.Process(
+            target=_serve,
+            args=(str(policy_folder), device, threads, self.requests, self.results),
+            daemon=True,
+        )
+        self.process.start()
+        self.busy = False
+        try:
+            kind, *payload = self.results.get(timeout=start_timeout_s)
+        except queue.Empty:
+            self.close()
+            raise InferenceError(
+                f"the inference process did not load {policy_folder} in {start_timeout_s:g} s"
+            ) from None
+        if kind != "ready":
+            self.close()
+            raise InferenceError(f"the inference process failed to load {policy_folder}:\n{payload[-1]}")
+
+    def submit(self, step: int, obs: dict[str, Any]) -> bool:
+        """Hand over the observation of tick ``step``; False (nothing sent) while a prediction runs."""
+        if self.busy:
+            return False
+        self.requests.put_nowait((step, obs))
+        self.busy = True
+        return True
+
+    def poll(self) -> list[tuple[int, np.ndarray, float]]:
+        """The (step, (T_a, 10) chunk, seconds) that have arrived; raises `InferenceError` if it failed."""
+        arrived = []
+        while True:
+            try:
+                kind, *payload = self.results.get_nowait()
+            except queue.Empty:
+                break
+            if kind == "error":
+                raise InferenceError(f"the inference process failed at step {payload[0]}:\n{payload[1]}")
+            arrived.append(tuple(payload))
+            self.busy = False
+        if not arrived and not self.process.is_alive():
+            raise InferenceError(f"the inference process died (exit code {self.process.exitcode})")
+        return arrived
+
+    def close(self) -> None:
+        if self.process.is_alive():
+            try:
+                self.requests.put_nowait(None)
+            except queue.Full:
+                pass
+            self.process.join(timeout=5)
+        if self.process.is_alive():
+            self.process.terminate()
+            self.process.join(timeout=5)
+
+
+def _serve(folder: str, device: str, threads: int, requests: Any, results: Any) -> None:
+    """The inference process: load the policy, then answer requests until a None arrives."""
+    import torch
+
+    torch.set_num_threads(threads)
+    try:
+        from cage.policies import DiffusionPolicy
+
+        policy = DiffusionPolicy.from_pretrained(folder, map_location=device).eval()
+    except Exception:  # reported to the loop, which stops
+        results.put(("error", -1, traceback.format_exc()))
+        return
+    results.put(("ready",))
+    while (request := requests.get()) is not None:
+        step, obs = request
+        start = time.perf_counter()
+        try:
+            chunk = policy.predict_action(obs)[0].detach().cpu().numpy()
+        except Exception:
+            results.put(("error", step, traceback.format_exc()))
+            return
+        results.put(("chunk", step, chunk, time.perf_counter() - start))
+
+
+def run_loop(
+    robot: Robot,
+    gripper: Gripper,
+    cameras: Mapping[str, Camera],
+    inference: Any,
+    obs_horizon: int,
+    config: DeployConfig,
+    postprocess: PostProcess,
+    done: Callable[[], bool] | None = None,
+    on_tick: Callable[[int], None] | None = None,
+) -> DeployLog:
+    """Drive the robot with the policy behind ``inference`` until ``done()``, ``max_steps`` or a stop.
+
+    Args:
+        robot, gripper, cameras: the hardware (`cage.deploy.hardware`); cameras named as the policy's.
+        inference: an `InferenceProcess` (or anything with its ``submit`` and ``poll``).
+        obs_horizon: the policy's T_o.
+        config: the loop's settings.
+        postprocess: what is done to a command before it is sent (`PostProcess.for_policy`).
+        done: ends the session early when it returns True (the simulator: every stage reached).
+        on_tick: called with the step at the end of every tick.
+
+    Returns:
+        The log. A KeyboardInterrupt or an `InferenceError` holds and stops the hardware; the log then
+        says so (``stopped_by``, ``error``) and the interrupt is not re-raised.
+    """
+    log = DeployLog()
+    period = 1.0 / config.hz
+    history = ObservationHistory(list(cameras), obs_horizon)
+    ensemble = TemporalEnsemble(config.ensemble_horizon, config.ensemble_k)
+    outstanding: tuple[int, float] | None = None  # (step, when) of the request in flight
+    try:
+        if config.ready_pose is not None:
+            for _ in range(config.ready_ticks):
+                gripper.move_to(config.ready_width)
+                robot.move_to(np.asarray(config.ready_pose, dtype=np.float64))
+        history.reset(observe(robot, gripper, cameras))
+        next_tick = time.perf_counter()
+        last_tick = None
+        for step in range(config.max_steps):
+            if step:
+                history.push(observe(robot, gripper, cameras))
+            if step % config.inference_interval == 0:
+                if inference.submit(step, history.batch()):
+                    outstanding = (step, time.perf_counter())
+                else:
+                    log.skipped_requests += 1
+            for requested, chunk, seconds in inference.poll():
+                ensemble.add(requested, chunk)
+                log.predictions.append({"step": requested, "latency_s": float(seconds)})
+                if outstanding is not None and outstanding[0] == requested:
+                    outstanding = None
+            late = outstanding is not None and time.perf_counter() - outstanding[1] > config.deadline_s
+            log.late += late
+            try:
+                command = None if late else ensemble.action(step)
+            except LookupError:  # no chunk yet (or none covers this tick)
+                command = None
+            if command is None:
+                log.holds += 1
+                robot.hold()
+            else:
+                safe = postprocess(command)
+                log.clipped += bool(np.any(safe[:3] != command[:3]))
+                gripper.move_to(float(safe[9]))
+                robot.move_to(safe[:9])
+            log.steps = step + 1
+            if on_tick is not None:
+                on_tick(step)
+            if done is not None and done():
+                log.stopped_by = "done"
+                break
+            next_tick += period
+            time.sleep(max(0.0, next_tick - time.perf_counter()))
+            now = time.perf_counter()
+            if last_tick is not None:
+                log.periods_s.append(now - last_tick)
+            last_tick = now
+            next_tick = max(next_tick, now)  # after an overrun, a full period again: no burst to catch up
+    except KeyboardInterrupt:
+        log.stopped_by, log.error = "interrupt", "stopped by Ctrl-C"
+    except InferenceError as error:
+        log.stopped_by, log.error = "inference", str(error)
+    finally:
+        if log.stopped_by in ("interrupt", "inference"):
+            robot.hold()
+        robot.stop()
+        gripper.stop()
+    return log
+
+
+def format_summary(summary: Mapping[str, Any]) -> str:
+    """The session's summary as plain text."""
+    latency, period = summary["latency_s"], summary["period_s"]
+    lines = [
+        f"{summary['steps']} ticks ({summary['stopped_by']}), {summary['predictions']} predictions",
+        f"prediction latency: mean {_ms(latency['mean'])}, p95 {_ms(latency['p95'])}, "
+        f"max {_ms(latency['max'])}",
+        f"loop period: {_ms(period['mean'])} (target {_ms(period['target'])}), "
+        f"jitter {_ms(period['jitter_std'])}, max {_ms(period['max'])}",
+        f"holds {summary['holds']} (late predictions {summary['late']}), skipped requests "
+        f"{summary['skipped_requests']}, clipped poses {summary['clipped']}",
+    ]
+    if summary["error"]:
+        lines.append(f"stopped: {summary['error']}")
+    return "\n".join(lines)
+
+
+def _ms(seconds: float | None) -> str:
+    return "n/a" if seconds is None else f"{seconds * 1000:.1f} ms"
+
+
+def _f(value: float) -> float | None:
+    return None if not np.isfinite(value) else float(value)

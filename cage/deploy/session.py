@@ -1,0 +1,79 @@
+"""`cage deploy --robot sim`: the runtime end to end against the simulator, judged by the task's stages."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+from cage.deploy.hardware import SimRig
+from cage.deploy.runtime import DeployConfig, InferenceProcess, run_loop
+from cage.utils import write_atomic
+
+
+def deploy_sim(
+    policy_folder: str | Path,
+    task: str = "transport",
+    level: str = "L0",
+    seed: int = 0,
+    device: str = "cpu",
+    threads: int = 1,
+    max_steps: int | None = None,
+    out: str = "outputs/deploy",
+    config: DeployConfig | None = None,
+) -> dict[str, Any]:
+    """Run a policy folder through the deployment runtime on the simulated rig.
+
+    Args:
+        policy_folder: a folder written by ``DiffusionPolicy.save_pretrained``.
+        task: the simulator's task.
+        level: the level the scene is built at.
+        seed: the object positions.
+        device: torch device of the inference process.
+        threads: torch threads of the inference process.
+        max_steps: ticks before the session ends (default: the task's).
+        out: folder of ``deploy_log.json``.
+        config: the loop's settings (rate, prediction interval, deadline, ensemble, ready pose).
+
+    Returns:
+        The ``deploy_log.json`` document: the log, its summary, and the stages the task reached.
+    """
+    import torch
+
+    from cage.evaluation.control import PostProcess
+    from cage.evaluation.recorded import recorded_image_size
+    from cage.policies import DiffusionPolicy
+    from cage.policies.folder import build_policy
+    from cage.sim import task_spec
+
+    folder = Path(policy_folder)
+    with torch.device("meta"):  # cameras, horizons and spec, without reading the weights twice
+        meta = build_policy(folder, DiffusionPolicy)
+    bounds = json.loads((folder / "normalizer.json").read_text())
+    manifest = (
+        json.loads((folder / "manifest.json").read_text()) if (folder / "manifest.json").is_file() else None
+    )
+    postprocess = PostProcess.for_bounds(bounds, meta.data_spec.action_frame, manifest)
+    settings = asdict(config) if config is not None else {}
+    settings["max_steps"] = max_steps or task_spec(task).max_steps
+    config = DeployConfig(**settings)
+    # Frames as training saw them: the recorded size, through the shards' JPEG codec.
+    size = recorded_image_size(manifest, meta.cameras) or meta.resize_size
+    rig = SimRig(task, level, size, seed, jpeg_quality=(manifest or {}).get("jpeg_quality"))
+    try:
+        inference = InferenceProcess(folder, device, threads)
+        try:
+            cameras = {name: rig.cameras[name] for name in meta.cameras}
+            log = run_loop(rig.robot, rig.gripper, cameras, inference, meta.obs_horizon, config, postprocess,
+                           done=lambda: rig.env.success)  # fmt: skip
+        finally:
+            inference.close()
+        stages = rig.stages()
+    finally:
+        rig.close()
+    path = Path(out) / "deploy_log.json"
+    document = {"task": task, "level": level, "seed": seed, "stages": stages, **log.to_json(config)}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_atomic(path, json.dumps(document, indent=2).encode())
+    return {**document, "log_file": str(path)}

@@ -300,8 +300,12 @@ class ClosedLoopSuccess(Callback):
                 )
 
     def on_train_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
-        if trainer.sanity_checking or (trainer.current_epoch + 1) % self.every_n_epochs:
-            return
+        if (
+            trainer.sanity_checking
+            or trainer.fast_dev_run
+            or (trainer.current_epoch + 1) % self.every_n_epochs
+        ):
+            return  # a smoke run (fast_dev_run) does not spend minutes in rollouts
         metrics = self._evaluate(trainer, pl_module) if trainer.is_global_zero else None
         metrics = trainer.strategy.broadcast(metrics, src=0)
         for name, value in metrics.items():  # where ModelCheckpoint reads its monitor

@@ -6,7 +6,13 @@
 
 paper:
   description: the paper's configuration (DINOv2-L, 224 px, 500 epochs); a GPU per member
-  configs: {cage: [], dp: [], rise_lite: []}
+  # Checkpoints and the registry's best alias selected by closed-loop success (every 50 epochs, 6 trials at
+  # L0), where a GPU makes the rollouts cheap against the training. The config evaluates Transport, the task
+  # of every registered experiment; another task's experiments need its own.
+  configs:
+    cage: [experiments/selection/closed_loop.yaml]
+    dp: [experiments/selection/closed_loop.yaml]
+    rise_lite: [experiments/selection/closed_loop.yaml]
   data: {episodes: 50, image_size: 224}
 
 cpu:

@@ -91,7 +91,9 @@ def describe_main(argv: list[str]) -> int:
         )
         return 0
     if args[0] == "--policy" and len(args) == 2:
-        model = _policy_on_meta(Path(args[1]))
+        from cage.policies.folder import policy_on_meta
+
+        model = policy_on_meta(Path(args[1]))
     else:
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", message="LightningCLI's args parameter")
@@ -108,17 +110,6 @@ def describe_main(argv: list[str]) -> int:
         print(f"{name:<{width}}{counts['trainable']:>15,}{counts['total']:>15,}")
     print(f"{'all':<{width}}{report['trainable']:>15,}{report['total']:>15,}")
     return 0
-
-
-def _policy_on_meta(folder: Path):
-    """A policy folder's model built from its config.json on the meta device (no weights read)."""
-    import torch
-
-    from cage.policies import DiffusionPolicy
-    from cage.policies.folder import build_policy
-
-    with torch.device("meta"):
-        return build_policy(folder, DiffusionPolicy)
 
 
 def data_main(argv: list[str]) -> int:
@@ -247,6 +238,7 @@ def robot_main(argv: list[str]) -> int:
     from cage import tracking
     from cage.evaluation import format_table
     from cage.evaluation.robot import positions_table, robot_positions, score_trials
+    from cage.policies.folder import policy_on_meta
 
     if argv and argv[0] == "positions":
         parser = ArgumentParser(
@@ -281,7 +273,7 @@ def robot_main(argv: list[str]) -> int:
     with tracking.resolve_policy(policy, uri) as (folder, run):
         info = {"name": Path(folder).name, "folder": str(Path(folder).resolve())}
         state = tracking.read_training_state(folder) if track and run is not None else None
-        results = score_trials(_policy_on_meta(Path(folder)), policy_info=info, **options)
+        results = score_trials(policy_on_meta(Path(folder)), policy_info=info, **options)
     print(format_table(results))
     if track and run is not None:
         step = tracking.log_evaluation(run, results, Path(options["out"]), state)

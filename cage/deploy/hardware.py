@@ -26,6 +26,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from cage import constants as K
+
 
 class Robot(Protocol):
     """An arm driven by Cartesian TCP targets in its base frame."""
@@ -155,7 +157,5 @@ class _SimCamera:
 
 def observe(robot: Robot, gripper: Gripper, cameras: dict[str, Camera]) -> dict[str, Any]:
     """One observation as `cage.evaluation.control.ObservationHistory` takes it."""
-    from cage import constants as K
-
     proprio = np.concatenate([robot.tcp_pose(), [gripper.width()]]).astype(np.float32)
     return {K.IMAGES: {name: camera.read() for name, camera in cameras.items()}, K.PROPRIO: proprio}

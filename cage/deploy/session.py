@@ -39,17 +39,13 @@ def deploy_sim(
     Returns:
         The ``deploy_log.json`` document: the log, its summary, and the stages the task reached.
     """
-    import torch
-
     from cage.evaluation.control import PostProcess
     from cage.evaluation.recorded import recorded_image_size
-    from cage.policies import DiffusionPolicy
-    from cage.policies.folder import build_policy
+    from cage.policies.folder import policy_on_meta
     from cage.sim import task_spec
 
     folder = Path(policy_folder)
-    with torch.device("meta"):  # cameras, horizons and spec, without reading the weights twice
-        meta = build_policy(folder, DiffusionPolicy)
+    meta = policy_on_meta(folder)  # the inference process reads the weights, once
     bounds = json.loads((folder / "normalizer.json").read_text())
     manifest = (
         json.loads((folder / "manifest.json").read_text()) if (folder / "manifest.json").is_file() else None

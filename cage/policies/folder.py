@@ -95,6 +95,14 @@ def build_policy(folder: str | Path, base: type[DiffusionPolicy]) -> DiffusionPo
     return policy_cls(**config["init_args"])
 
 
+def policy_on_meta(folder: str | Path) -> DiffusionPolicy:
+    """A folder's policy built on the meta device: its cameras, horizons and data spec, no weights read."""
+    from cage.policies.base import DiffusionPolicy
+
+    with torch.device("meta"):
+        return build_policy(folder, DiffusionPolicy)
+
+
 def policy_class(class_path: str, base: type[DiffusionPolicy]) -> type[DiffusionPolicy] | None:
     """The class a ``class_path`` names (``cage.policies.CAGE``), or None unless it subclasses ``base``."""
     module_name, _, class_name = str(class_path).rpartition(".")

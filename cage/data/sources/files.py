@@ -10,6 +10,8 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")  # in the order a frame stored twice is looked for
+
 
 def read_rgb_frames(paths: Sequence[Path], error: type[Exception], resize: int | None = None) -> np.ndarray:
     """uint8 (T, H, W, 3) from image files of one size.

@@ -27,11 +27,10 @@ from typing import Any
 import numpy as np
 
 from cage.data.episode import CAMERA_NAME, Episode
-from cage.data.sources.files import read_json_object, read_rgb_frames
+from cage.data.sources.files import IMAGE_SUFFIXES, read_json_object, read_rgb_frames
 from cage.data.sources.report import write_converted, write_report
 from cage.utils import progress_bar
 
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 POSE_FILES = ("proprio.npy", "action.npy")
 
 

@@ -37,12 +37,11 @@ import numpy as np
 from PIL import Image
 
 from cage.data.episode import Episode
-from cage.data.sources.files import read_json_object, read_rgb_frames
+from cage.data.sources.files import IMAGE_SUFFIXES, read_json_object, read_rgb_frames
 from cage.data.sources.poses import rotation_matrices
 from cage.data.sources.report import write_converted, write_report
 from cage.utils import progress_bar
 
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 DEMO_NAME = re.compile(r"^task_(\d+)_user_(\d+)_scene_(\d+)_cfg_(\d+)$")
 MIN_LENGTH_MS, MAX_LENGTH_MS, WINDOW_SLACK_MS = 1_000, 120_000, 50
 _A_TCP = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # UR5's TCP alignment (RH20T API)
@@ -329,7 +328,7 @@ def _depth(path: Path, scale: float) -> np.ndarray:
     try:
         with Image.open(path) as image:
             values = np.asarray(image).astype(np.float64) * scale
-    except (OSError, FileNotFoundError) as exc:
+    except OSError as exc:  # a missing file too
         raise RH20TDemoError(f"{path}: cannot read the depth frame ({exc})") from exc
     return np.round(values).astype(np.uint16)
 

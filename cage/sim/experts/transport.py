@@ -9,7 +9,10 @@ import numpy as np
 from cage.sim.experts.base import ScriptedExpert, Waypoint, tool_rotation
 from cage.sim.scene import FINGER_CENTRE_Z, FINGER_HALF, MAX_WIDTH
 
-DROP_REGION = (0.40, 0.66, -0.22, -0.08)  # x_min, x_max, y_min, y_max of the drop point (right half)
+# x_min, x_max, y_min, y_max of the drop point (right half). The choices no camera shows before they are made
+# (where to drop, how high to lift, how to turn while carrying) vary little: a policy that sees T_o frames cannot
+# tell them apart, and wide ranges make the carry a mixture of motions it averages (README, the table).
+DROP_REGION = (0.50, 0.56, -0.18, -0.12)
 TIP_CLEARANCE = 0.006  # m between the finger tips and the table at the grasp
 
 
@@ -42,13 +45,13 @@ class TransportExpert(ScriptedExpert):
         yield Waypoint(grasp, grasp_rotation, 0.0, min_ticks=5)  # close
         yield Waypoint(grasp, grasp_rotation, 0.0, min_ticks=2)  # let the grip build up
 
-        lift = grasp + np.array([0.0, 0.0, rng.uniform(0.10, 0.16)])
+        lift = grasp + np.array([0.0, 0.0, rng.uniform(0.11, 0.13)])
         yield Waypoint(lift, grasp_rotation, 0.0)
         x_min, x_max, y_min, y_max = DROP_REGION
         drop_xy = np.array([rng.uniform(x_min, x_max), rng.uniform(y_min, y_max)])
-        carry_rotation = tool_rotation(yaw + rng.uniform(-0.3, 0.3))
+        carry_rotation = tool_rotation(yaw + rng.uniform(-0.1, 0.1))
         yield Waypoint(np.array([*drop_xy, lift[2]]), carry_rotation, 0.0)
-        drop = np.array([*drop_xy, grasp[2] + rng.uniform(0.02, 0.05)])
+        drop = np.array([*drop_xy, grasp[2] + rng.uniform(0.02, 0.04)])
         yield Waypoint(drop, carry_rotation, 0.0)
         yield Waypoint(drop, carry_rotation, open_width, min_ticks=4)  # release
         yield Waypoint(drop + np.array([0.0, 0.0, 0.10]), carry_rotation, open_width)

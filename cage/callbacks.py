@@ -29,8 +29,9 @@ class DiffusionEMA(WeightAveraging):
     Lightning's ``EMAWeightAveraging`` uses a fixed decay). The official CAGE code has no EMA.
 
     The update is one foreach ``lerp_`` per device and dtype group (a Python loop over ~300 tensors
-    cost 58 ms a step on 2 CPU cores, against 7 ms). Note: ``AveragedModel`` copies the whole module,
-    frozen DINOv2 base included (memory cost of one more copy of the backbone).
+    cost 58 ms a step on 2 CPU cores, against 7 ms). Only what trains is averaged: the average shares
+    the module's frozen parameters (CAGE's DINOv2-L base, 304 M) instead of copying them, and the update
+    skips them. Nothing may change them in place (e.g. merge LoRA into the average: export a folder).
 
     Args:
         power: warm-up exponent (DP: 0.75).
@@ -54,6 +55,32 @@ class DiffusionEMA(WeightAveraging):
         self.min_decay, self.max_decay = min_decay, max_decay
         super().__init__(device=device, use_buffers=True, multi_avg_fn=self._ema)
 
+    def setup(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
+        if stage != "fit" or (self._device is not None and torch.device(self._device) != pl_module.device):
+            super().setup(trainer, pl_module, stage)  # an average on another device holds its own copy
+            return
+        frozen = [
+            (module_name, module, name, parameter)
+            for module_name, module in pl_module.named_modules()
+            for name, parameter in module.named_parameters(recurse=False)
+            if not parameter.requires_grad
+        ]
+        for _, module, name, _ in frozen:  # left out of AveragedModel's deepcopy ...
+            module._parameters[name] = None
+        try:
+            super().setup(trainer, pl_module, stage)
+        finally:
+            copies = dict(self._average_model.module.named_modules()) if self._average_model else {}
+            for module_name, module, name, parameter in frozen:  # ... and then held by both
+                module._parameters[name] = parameter
+                if module_name in copies:
+                    copies[module_name]._parameters[name] = parameter
+
+    def on_fit_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        # The average was copied before the policy's setup gave it its data's manifest (frame sizes).
+        if self.averaged_module is not None and hasattr(pl_module, "data_manifest"):
+            self.averaged_module.data_manifest = pl_module.data_manifest
+
     def decay(self, step: int | torch.Tensor) -> torch.Tensor:
         """Decay applied at the update after ``step`` earlier averaged updates (DP's step counting)."""
         step = torch.as_tensor(step, dtype=torch.float64) - 1
@@ -72,7 +99,10 @@ class DiffusionEMA(WeightAveraging):
         if not averaged[0].is_floating_point():  # integer buffers (counters) follow the model
             torch._foreach_copy_(averaged, current)
             return
-        torch._foreach_lerp_(averaged, current, 1.0 - float(self.decay(num_averaged)))
+        pairs = [(a, c) for a, c in zip(averaged, current, strict=True) if a.data_ptr() != c.data_ptr()]
+        if pairs:  # shared (frozen) parameters are their own average
+            averaged, current = (list(group) for group in zip(*pairs, strict=True))
+            torch._foreach_lerp_(averaged, current, 1.0 - float(self.decay(num_averaged)))
 
 
 def run_directory(trainer: pl.Trainer) -> Path:
@@ -321,8 +351,6 @@ class ClosedLoopSuccess(Callback):
         for callback in trainer.callbacks:
             if isinstance(callback, DiffusionEMA) and callback.averaged_module is not None:
                 policy = callback.averaged_module
-                # The average was copied before setup gave the policy its data's manifest (frame sizes).
-                policy.data_manifest = pl_module.data_manifest
         start = time.perf_counter()
         results = evaluate_policy(
             policy, self.task, run_directory(trainer) / "closed_loop" / f"step-{trainer.global_step}",

@@ -10,6 +10,7 @@ from lightning.pytorch.callbacks import ModelCheckpoint
 from torch.optim.swa_utils import AveragedModel
 
 from cage.callbacks import ClosedLoopSuccess, DiffusionEMA
+from tests.test_policy_cage import tiny_cage
 
 
 def dp_decay(optimization_step: int, power: float = 0.75, inv_gamma: float = 1.0, max_value: float = 0.9999):
@@ -48,6 +49,40 @@ def test_average_follows_diffusion_policy_over_updates() -> None:
     for g, e in zip(got, expected, strict=True):
         assert g.dtype == e.dtype
         assert torch.allclose(g, e, atol=1e-6), (g, e)
+
+
+def test_the_average_shares_frozen_weights_and_averages_what_trains() -> None:
+    """A CAGE with a frozen DINOv2 base: the average holds the base's very tensors (no copy), averages
+    LoRA and the rest by DP's decay, and after a swap for validation the module's frozen base is intact."""
+    policy = tiny_cage()
+    ema = DiffusionEMA()
+    ema.setup(None, policy, "fit")
+    frozen = {n for n, p in policy.named_parameters() if not p.requires_grad}
+    assert frozen and len(frozen) < len(list(policy.parameters()))
+    average = dict(ema.averaged_module.named_parameters())
+    assert set(average) == {n for n, _ in policy.named_parameters()}
+    for name, parameter in policy.named_parameters():
+        shared = average[name].data_ptr() == parameter.data_ptr()
+        assert shared == (name in frozen), name
+    base_before = {n: p.detach().clone() for n, p in policy.named_parameters() if n in frozen}
+    trained_start = {n: p.detach().clone() for n, p in policy.named_parameters() if n not in frozen}
+    expected = {}
+    for update in range(3):
+        with torch.no_grad():
+            for parameter in policy.parameters():
+                if parameter.requires_grad:
+                    parameter.add_(1.0)
+        ema._average_model.update_parameters(policy)
+        decay = dp_decay(update)  # update 0 copies (decay 0)
+        expected = {
+            n: decay * expected.get(n, 0.0) + (1 - decay) * (v + update + 1) for n, v in trained_start.items()
+        }
+    for name, value in expected.items():
+        assert torch.allclose(average[name].detach(), value, atol=1e-6), name
+    ema._swap_models(policy)
+    ema._swap_models(policy)
+    for name, value in base_before.items():
+        assert torch.equal(dict(policy.named_parameters())[name].detach(), value), name
 
 
 def test_bad_decay_bounds() -> None:

@@ -116,6 +116,22 @@ def test_only_lora_and_projections_train_and_every_camera_gets_gradients():
     assert all(p.grad is None for name, p in named.items() if name not in trainable)
 
 
+def test_gradient_checkpointing_gives_the_same_loss_and_gradients_and_attention_is_sdpa():
+    grads = []
+    for checkpointing in (False, True):
+        encoder = tiny_encoder(gradient_checkpointing=checkpointing, lora_dropout=0.0).train()
+        for camera in CAMERAS:
+            randomize_lora_b(encoder, camera)
+        torch.manual_seed(1)
+        encoder(random_images()).square().mean().backward()
+        grads.append({n: p.grad.clone() for n, p in encoder.named_parameters() if p.requires_grad})
+        assert encoder.backbone.get_base_model().is_gradient_checkpointing == checkpointing
+        assert encoder.backbone_config._attn_implementation == "sdpa"
+    assert grads[0].keys() == grads[1].keys()
+    for name, grad in grads[0].items():
+        assert torch.allclose(grad, grads[1][name], atol=1e-6), name
+
+
 def test_a_trained_base_gets_gradients_from_every_camera_and_keeps_them_trainable():
     encoder = tiny_encoder(train_backbone=True).train()
     base_q = encoder.backbone.get_base_model().encoder.layer[0].attention.q_proj.base_layer.weight

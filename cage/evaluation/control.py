@@ -25,7 +25,8 @@ class Policy(Protocol):
     """What a rollout needs of a policy (every `cage.policies.DiffusionPolicy` provides it).
 
     A policy may also have a ``data_spec`` (`cage.data.spec.DataSpec`): its ``depth_cameras`` get depth
-    and calibration in the observations, and an ``action_frame`` camera gets its calibration.
+    and calibration in the observations, and an ``action_frame`` camera gets its calibration; and a
+    ``reset()``, called before new episodes start.
     """
 
     cameras: Sequence[str]

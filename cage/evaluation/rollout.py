@@ -149,6 +149,8 @@ def rollout_batch(
             f"inference_interval {config.inference_interval} exceeds the {horizon} ensembled steps"
         )
     record_video = record_video or [False] * len(envs)
+    if hasattr(policy, "reset"):  # new episodes: nothing of earlier predictions is kept (token cache)
+        policy.reset()
     torch.manual_seed(seed)
     episodes = [
         _Episode(env, policy, config, horizon, TrialRecord(trial, seed, position), video)

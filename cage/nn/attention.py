@@ -26,6 +26,28 @@ def _check_dropout(dropout: float) -> None:
         raise ValueError(f"dropout must be in [0, 1), got {dropout=}")
 
 
+class FixedCondition:
+    """Condition tokens (B, M, Dc) whose key and value projections each attention computes once.
+
+    The DDIM loop calls the denoiser at every step with the same condition: its keys and values are the
+    same at all steps (`AttnUnet1D.fix_condition` makes one per prediction).
+    """
+
+    def __init__(self, tokens: torch.Tensor) -> None:
+        self.tokens = tokens
+        self._key_values: dict[MultiHeadAttention, tuple[torch.Tensor, torch.Tensor]] = {}
+
+    @property
+    def shape(self) -> torch.Size:
+        return self.tokens.shape
+
+    def key_value(self, attention: MultiHeadAttention) -> tuple[torch.Tensor, torch.Tensor]:
+        """``attention``'s (B, h, M, d) keys and values of the tokens, computed at its first call."""
+        if attention not in self._key_values:
+            self._key_values[attention] = attention.key_value(self.tokens)
+        return self._key_values[attention]
+
+
 class MultiHeadAttention(nn.Module):
     """Multi-head attention through `torch.nn.functional.scaled_dot_product_attention`.
 
@@ -52,24 +74,35 @@ class MultiHeadAttention(nn.Module):
         self.to_out = nn.Linear(dim, dim)
         self.out_dropout = nn.Dropout(dropout)
 
+    def key_value(self, context: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, M, Dc) tokens -> their (B, h, M, d) keys and values."""
+        k = rearrange(self.to_k(context), "b m (h d) -> b h m d", h=self.num_heads)
+        v = rearrange(self.to_v(context), "b m (h d) -> b h m d", h=self.num_heads)
+        return k, v
+
     def forward(
-        self, x: torch.Tensor, context: torch.Tensor | None = None, mask: torch.Tensor | None = None
+        self,
+        x: torch.Tensor,
+        context: torch.Tensor | FixedCondition | None = None,
+        mask: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Attend from ``x`` to ``context`` (to ``x`` itself when ``context`` is None).
 
         Args:
             x: Query tokens (B, N, D).
-            context: Key/value tokens (B, M, Dc), or None for self-attention.
+            context: Key/value tokens (B, M, Dc) (a `FixedCondition` reuses their projections), or None
+                for self-attention.
             mask: Boolean (N, M) or (B, N, M); True = may attend. Every row needs at least one True,
                 otherwise that query's output is NaN.
 
         Returns:
             (B, N, D)
         """
-        context = x if context is None else context
         q = rearrange(self.to_q(x), "b n (h d) -> b h n d", h=self.num_heads)
-        k = rearrange(self.to_k(context), "b m (h d) -> b h m d", h=self.num_heads)
-        v = rearrange(self.to_v(context), "b m (h d) -> b h m d", h=self.num_heads)
+        if isinstance(context, FixedCondition):
+            k, v = context.key_value(self)
+        else:
+            k, v = self.key_value(x if context is None else context)
         if mask is not None and mask.dim() == 3:
             mask = rearrange(mask, "b n m -> b 1 n m")  # broadcast over heads
         # SDPA applies dropout_p whatever the module's mode, so gate it on self.training.
@@ -145,7 +178,7 @@ class TransformerBlock(nn.Module):
     def forward(
         self,
         x: torch.Tensor,
-        cond: torch.Tensor | None = None,
+        cond: torch.Tensor | FixedCondition | None = None,
         self_mask: torch.Tensor | None = None,
         cross_mask: torch.Tensor | None = None,
     ) -> torch.Tensor:

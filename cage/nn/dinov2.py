@@ -9,13 +9,14 @@ from __future__ import annotations
 
 import copy
 import inspect
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import torch
 from einops import rearrange
 from peft import LoraConfig, PeftModel, get_peft_model
 from torch import nn
+from torch.utils.checkpoint import checkpoint
 from transformers import Dinov2Config, Dinov2Model
 
 from cage.constants import IMAGENET_MEAN, IMAGENET_STD
@@ -35,6 +36,8 @@ _HUB_SIZES = {
     "facebook/dinov2-large": "vitl14",
     "facebook/dinov2-giant": "vitg14",
 }
+# Fused attention (torch's scaled_dot_product_attention), whatever transformers' default of the day.
+ATTENTION = "sdpa"
 # LoRA goes on the q/k/v projections of every attention; transformers 5.x and 4.x name them differently.
 _QKV_NAMES = (("q_proj", "k_proj", "v_proj"), ("query", "key", "value"))
 
@@ -44,7 +47,9 @@ def _named_config(size: str, overrides: dict[str, Any]) -> Dinov2Config:
     unknown = sorted(set(overrides) - known)
     if unknown:
         raise ValueError(f"backbone_overrides has keys Dinov2Config does not know: {unknown}")
-    return Dinov2Config(**{**_COMMON_CONFIG, **DINOV2_SIZES[size], **overrides})
+    return Dinov2Config(
+        **{**_COMMON_CONFIG, **DINOV2_SIZES[size], **overrides}, attn_implementation=ATTENTION
+    )
 
 
 def _qkv_module_names(model: nn.Module) -> list[str]:
@@ -80,6 +85,8 @@ class DINOv2Encoder(nn.Module):
         use_rslora: Rank-stabilized scaling alpha / sqrt(r) instead of alpha / r.
         train_backbone: Train the shared base too (CAGE freezes it). For a random-init base, which has
             no pretrained features to keep (the CPU presets: no weights can be downloaded there).
+        gradient_checkpointing: Recompute each ViT layer's activations in the backward pass instead of
+            keeping them (training memory for time; the outputs and gradients are the same).
     """
 
     def __init__(
@@ -93,6 +100,7 @@ class DINOv2Encoder(nn.Module):
         lora_dropout: float = 0.1,
         use_rslora: bool = True,
         train_backbone: bool = False,
+        gradient_checkpointing: bool = False,
     ):
         super().__init__()
         cameras = tuple(cameras)
@@ -110,6 +118,14 @@ class DINOv2Encoder(nn.Module):
         base, self.pretrained = self._build_base(backbone, backbone_overrides)
         self.backbone_config: Dinov2Config = base.config
         base.requires_grad_(False)
+        if gradient_checkpointing:
+            enable = (
+                getattr(base, "activation_checkpointing_enable", None) or base.gradient_checkpointing_enable
+            )
+            enable()
+            for layer in base.modules():  # transformers' hook for the checkpoint function of each layer
+                if getattr(layer, "gradient_checkpointing", False):
+                    layer._gradient_checkpointing_func = self._checkpoint
 
         lora = LoraConfig(
             r=lora_rank,
@@ -154,11 +170,11 @@ class DINOv2Encoder(nn.Module):
             if backbone in _HUB_SIZES:
                 config = _named_config(_HUB_SIZES[backbone], {})
             else:
-                config = Dinov2Config.from_pretrained(backbone)
+                config = Dinov2Config.from_pretrained(backbone, attn_implementation=ATTENTION)
             return Dinov2Model(config), True
         # transformers 5 loads in the checkpoint's dtype by default; keep the base in float32 like the
         # LoRA weights (use autocast for bf16).
-        return Dinov2Model.from_pretrained(backbone).float(), True
+        return Dinov2Model.from_pretrained(backbone, attn_implementation=ATTENTION).float(), True
 
     def num_tokens(self, image_size: int) -> int:
         """Number of patch tokens L of one square ``image_size`` frame ((S / 14) ** 2, 256 at 224)."""
@@ -181,6 +197,18 @@ class DINOv2Encoder(nn.Module):
         self.backbone.set_adapter(camera)
         for parameter, requires_grad in flags:
             parameter.requires_grad_(requires_grad)
+
+    def _checkpoint(self, layer: Callable[..., Any], *args: Any) -> Any:
+        """One ViT layer under torch's (non-reentrant) checkpoint, recomputed in the backward pass through
+        the adapter it ran with: by then the other cameras' forward passes have switched it."""
+        camera = self.backbone.active_adapter if self.backbone is not None else None
+
+        def run(*inputs: Any) -> Any:
+            if camera is not None:
+                self._activate_adapter(camera)
+            return layer(*inputs)
+
+        return checkpoint(run, *args, use_reentrant=False)
 
     def _encode(self, camera: str, pixels: torch.Tensor) -> torch.Tensor:
         """(F, 3, S, S) normalized frames -> (F, L, hidden) patch tokens through ``camera``'s adapter."""
@@ -212,15 +240,29 @@ class DINOv2Encoder(nn.Module):
             if images[camera].dtype != torch.uint8:
                 raise ValueError(f"images[{camera!r}] must be uint8, got {images[camera].dtype}")
 
-        batch = first[0]
-        tokens = []
-        for camera in self.cameras:
-            # All B * T frames of one camera go through the backbone in one call.
-            frames = rearrange(images[camera], "b t c h w -> (b t) c h w")
-            pixels = (frames.to(self.image_mean.dtype) / 255.0 - self.image_mean) / self.image_std
-            patches = self.projections[camera](self._encode(camera, pixels))  # ((b t), l, d)
-            tokens.append(rearrange(patches, "(b t) l d -> b t l d", b=batch))
-        return torch.stack(tokens, dim=1)  # (b, n, t, l, d)
+        frames = {camera: rearrange(images[camera], "b t c h w -> (b t) c h w") for camera in self.cameras}
+        tokens = self.encode_frames(frames)
+        return torch.stack(
+            [rearrange(tokens[camera], "(b t) l d -> b t l d", b=first[0]) for camera in self.cameras], dim=1
+        )  # (b, n, t, l, d)
+
+    def encode_frames(self, frames: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """camera -> uint8 (F, 3, S, S) frames, any of the cameras -> camera -> (F, L, out_dim) tokens.
+
+        All frames of one camera go through the backbone in one call; in eval mode with the LoRA unmerged,
+        all cameras' frames go in one call (peft's mixed-adapter batch: each frame through its camera's
+        adapter on the one shared base).
+        """
+        pixels = {
+            camera: (f.to(self.image_mean.dtype) / 255.0 - self.image_mean) / self.image_std
+            for camera, f in frames.items()
+        }
+        if self.merged_backbones is None and not self.training and len(pixels) > 1:
+            adapters = [camera for camera, p in pixels.items() for _ in range(len(p))]
+            patches = self.backbone(pixel_values=torch.cat(list(pixels.values())), adapter_names=adapters)
+            hidden = patches.last_hidden_state[:, 1:].split([len(p) for p in pixels.values()])  # drop CLS
+            return {camera: self.projections[camera](h) for camera, h in zip(pixels, hidden, strict=True)}
+        return {camera: self.projections[camera](self._encode(camera, p)) for camera, p in pixels.items()}
 
     @torch.no_grad()
     def merge_adapters(self) -> None:

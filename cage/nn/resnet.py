@@ -119,13 +119,20 @@ class KeypointEncoder(nn.Module):
         first = shapes[self.cameras[0]]
         if len(first) != 5 or first[2] != 3 or any(shape[:2] != first[:2] for shape in shapes.values()):
             raise ValueError(f"images must all be uint8 (B, T, 3, S, S) with the same B, T, got {shapes}")
-        tokens = []
-        for camera in self.cameras:
-            frames = rearrange(images[camera], "b t c h w -> (b t) c h w")
-            pixels = (frames.to(self.image_mean.dtype) / 255.0 - self.image_mean) / self.image_std
-            features = self.poolers[camera](self.trunks[camera](pixels))  # ((b t), d)
-            tokens.append(rearrange(features, "(b t) d -> b t 1 d", b=first[0]))
-        return torch.stack(tokens, dim=1)  # (b, n, t, 1, d)
+        frames = {camera: rearrange(images[camera], "b t c h w -> (b t) c h w") for camera in self.cameras}
+        tokens = self.encode_frames(frames)
+        return torch.stack(
+            [rearrange(tokens[camera], "(b t) 1 d -> b t 1 d", b=first[0]) for camera in self.cameras], dim=1
+        )  # (b, n, t, 1, d)
+
+    def encode_frames(self, frames: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """camera -> uint8 (F, 3, S, S) frames, any of the cameras -> camera -> (F, 1, out_dim) tokens."""
+        tokens = {}
+        for camera, camera_frames in frames.items():
+            pixels = (camera_frames.to(self.image_mean.dtype) / 255.0 - self.image_mean) / self.image_std
+            features = self.poolers[camera](self.trunks[camera](pixels))  # (f, d)
+            tokens[camera] = rearrange(features, "f d -> f 1 d")
+        return tokens
 
 
 class ResNetEncoder(KeypointEncoder):

@@ -20,7 +20,7 @@ import torch
 from einops import rearrange
 from torch import nn
 
-from cage.nn.attention import TransformerBlock
+from cage.nn.attention import FixedCondition, TransformerBlock
 from cage.nn.embeddings import DiffusionStepEmbedding
 from cage.nn.unet_blocks import (
     ConditionalResidualBlock1D,
@@ -153,20 +153,25 @@ class AttnUnet1D(nn.Module):
                     if isinstance(module, (nn.Linear, nn.Conv1d, nn.ConvTranspose1d)):
                         module.weight.div_(math.sqrt(2.0 * depth))
 
+    def fix_condition(self, cond: torch.Tensor) -> FixedCondition:
+        """(B, M, cond_dim) condition tokens, normalized, whose cross-attention keys and values are computed
+        at the first denoising step and reused at the others (one prediction's DDIM loop)."""
+        return FixedCondition(self.cond_norm(cond))
+
     def forward(
-        self, sample: torch.Tensor, timestep: torch.Tensor | int | float, cond: torch.Tensor
+        self, sample: torch.Tensor, timestep: torch.Tensor | int | float, cond: torch.Tensor | FixedCondition
     ) -> torch.Tensor:
         """Predict the noise of a noisy sequence.
 
         Args:
             sample: (B, L, input_dim) noisy sequence (in CAGE: T_o proprio steps ++ T_a noisy actions).
             timestep: Diffusion step k: a number, a 0-d tensor or (B,) tensor (long or float).
-            cond: (B, M, cond_dim) condition tokens (the perceiver latents).
+            cond: (B, M, cond_dim) condition tokens (the perceiver latents), or `fix_condition`'s.
 
         Returns:
             (B, L, input_dim)
         """
-        if sample.dim() != 3 or cond.dim() != 3 or cond.shape[0] != sample.shape[0]:
+        if sample.dim() != 3 or len(cond.shape) != 3 or cond.shape[0] != sample.shape[0]:
             raise ValueError(
                 f"sample must be (B, L, D) and cond (B, M, D_c) with the same B, "
                 f"got {tuple(sample.shape)} and {tuple(cond.shape)}"
@@ -178,7 +183,8 @@ class AttnUnet1D(nn.Module):
         step_embedding = self.step_embedding(timesteps).to(sample.dtype)
 
         # 2. Condition tokens, normalized once for every cross-attention.
-        cond = self.cond_norm(cond)
+        if not isinstance(cond, FixedCondition):
+            cond = self.cond_norm(cond)
 
         # 3. Pad the length to a multiple of 2**(levels-1), repeating the last element.
         x = pad_length(rearrange(sample, "b l d -> b d l"), self.length_multiple)

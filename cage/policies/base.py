@@ -27,6 +27,7 @@ from cage.data.augment import FrameResize
 from cage.data.observation import camera_extrinsics, observation_batch
 from cage.data.spec import DataSpec
 from cage.policies.folder import jsonable_config, load_policy, per_axis_reach, save_policy
+from cage.policies.frame_cache import FrameTokenCache
 
 ACTION_ERRORS = ("xyz_error_m", "rotation_error_deg", "width_error_m")  # val/ and test/ metrics
 CHECKPOINT_MANIFEST_KEY = "cage_data_manifest"  # the training data's manifest inside a checkpoint
@@ -101,6 +102,7 @@ class DiffusionPolicy(pl.LightningModule):
         self.sampling_scheduler = DDIMScheduler.from_config(self.noise_scheduler.config)
         self.action_codec = ActionCodec(action_representation)
         self.data_manifest: dict[str, Any] | None = None
+        self.token_cache: FrameTokenCache | None = None  # set by `prepare_for_inference`
         # Means over every validation / test sample of all ranks (torchmetrics syncs them under DDP); their
         # states are not persistent, so weights and checkpoints are unchanged.
         self.val_errors = nn.ModuleDict({name: MeanMetric() for name in ACTION_ERRORS})
@@ -133,6 +135,11 @@ class DiffusionPolicy(pl.LightningModule):
         """(B, T_a, 10) noisy actions, (B,) diffusion steps -> (B, T_a, 10) predicted noise."""
         raise NotImplementedError
 
+    def fix_condition(self, cond: torch.Tensor) -> Any:
+        """The condition as the denoiser takes it at every step of one prediction (`sample_actions`): a
+        policy whose denoiser can reuse work across the steps (attention keys and values) prepares it."""
+        return cond
+
     def encoder_parameters(self) -> list[nn.Parameter]:
         """Trainable parameters of the image encoder (they get `encoder_lr_ratio`)."""
         return []
@@ -142,7 +149,28 @@ class DiffusionPolicy(pl.LightningModule):
         return set()
 
     def prepare_for_inference(self) -> None:
-        """Make the policy faster for deployment (e.g. merge LoRA); it is not trained afterwards."""
+        """Make the policy faster for deployment; it is not trained afterwards.
+
+        A policy whose ``encoder`` encodes each frame on its own (``encode_frames``) keeps each frame's
+        tokens from one prediction to the next (`image_tokens`).
+        """
+        if hasattr(getattr(self, "encoder", None), "encode_frames"):
+            self.token_cache = FrameTokenCache()
+
+    def reset(self) -> None:
+        """Forget the frames of earlier predictions (at the start of an episode)."""
+        if self.token_cache is not None:
+            self.token_cache.clear()
+
+    def image_tokens(self, images: dict[str, torch.Tensor]) -> torch.Tensor:
+        """camera -> uint8 (B, T_o, 3, S, S) frames -> (B, N_cam, T_o, L, D) tokens of ``self.encoder``.
+
+        After `prepare_for_inference`, in eval mode without autograd, through the token cache: only frames
+        that the previous prediction did not see are encoded.
+        """
+        if self.token_cache is None or self.training or torch.is_grad_enabled():
+            return self.encoder(images)
+        return self.token_cache.tokens(self.encoder, images)
 
     # ----------------------------------------------------------------------------------------------
     # Diffusion
@@ -184,7 +212,8 @@ class DiffusionPolicy(pl.LightningModule):
             noise: (B, T_a, 10) the initial sample; None draws it (given: reproducible predictions).
         """
         cond = self.encode_observations(batch)
-        batch_size = cond.shape[0]
+        batch_size, device = cond.shape[0], cond.device
+        cond = self.fix_condition(cond)
         shape = (batch_size, self.action_horizon, K.ACTION_DIM)
         if noise is not None and tuple(noise.shape) != shape:
             raise ValueError(f"noise must have shape {shape} (B, T_a, 10), got {tuple(noise.shape)}")
@@ -194,12 +223,12 @@ class DiffusionPolicy(pl.LightningModule):
             scheduler.set_timesteps(steps)
         # The sample stays float32 under bf16 autocast: DDIM updates are small differences.
         if noise is None:
-            actions = torch.randn(shape, device=cond.device)
+            actions = torch.randn(shape, device=device)
         else:
-            actions = noise.to(device=cond.device, dtype=torch.float32)
+            actions = noise.to(device=device, dtype=torch.float32)
         actions = actions * scheduler.init_noise_sigma
         for t in scheduler.timesteps:
-            timesteps = torch.full((batch_size,), int(t), device=cond.device, dtype=torch.long)
+            timesteps = torch.full((batch_size,), int(t), device=device, dtype=torch.long)
             predicted = self.predict_noise(actions, timesteps, cond, batch).float()
             actions = scheduler.step(predicted, t, actions).prev_sample
         return actions

@@ -77,6 +77,8 @@ class CAGE(DiffusionPolicy):
         lora_alpha: LoRA alpha (rsLoRA scaling alpha / sqrt(rank)).
         lora_dropout: LoRA dropout.
         train_backbone: train DINOv2's shared base too (the paper freezes it; for random-init bases).
+        gradient_checkpointing: recompute DINOv2's activations in the backward pass (less memory, ~1/3
+            more encoder time; the same gradients).
         resnet: ResNet of the "resnet" encoder ("resnet18" / "resnet34" / "resnet50"; DP in CAGE: 50).
         cnn_channels: layer widths of the "cnn" encoder.
         perceiver_layers: causal self-attention blocks after the cross-attention block.
@@ -112,6 +114,7 @@ class CAGE(DiffusionPolicy):
         lora_alpha: int = 16,
         lora_dropout: float = 0.1,
         train_backbone: bool = False,
+        gradient_checkpointing: bool = False,
         resnet: ResNetName = "resnet50",
         cnn_channels: Sequence[int] = (32, 64, 64, 64),
         perceiver_layers: int = 4,
@@ -157,6 +160,7 @@ class CAGE(DiffusionPolicy):
                 lora_alpha=lora_alpha,
                 lora_dropout=lora_dropout,
                 train_backbone=train_backbone,
+                gradient_checkpointing=gradient_checkpointing,
             )
         elif encoder == "resnet":
             self.encoder = ResNetEncoder(self.cameras, resnet=resnet, out_dim=token_dim)
@@ -214,7 +218,7 @@ class CAGE(DiffusionPolicy):
 
         M = T_o with the causal perceiver, N_cam * T_o with the average.
         """
-        tokens = self.encoder(batch[K.IMAGES])  # (B, N, T_o, L, D)
+        tokens = self.image_tokens(batch[K.IMAGES])  # (B, N, T_o, L, D)
         tokens = tokens + self.obs_time_embedding + self.camera_embedding
         return self.perceiver(tokens)  # (B, M, D)
 
@@ -229,6 +233,11 @@ class CAGE(DiffusionPolicy):
         sample = torch.cat([proprio, noisy_actions], dim=1)  # (B, T_o + T_a, 10)
         return self.noise_predictor(sample, timesteps, cond)[:, self.obs_horizon :]
 
+    def fix_condition(self, cond: torch.Tensor) -> Any:
+        if isinstance(self.noise_predictor, AttnUnet1D):
+            return self.noise_predictor.fix_condition(cond)  # keys and values once for all DDIM steps
+        return cond
+
     def encoder_parameters(self) -> list[nn.Parameter]:
         return [p for p in self.encoder.parameters() if p.requires_grad]
 
@@ -237,7 +246,11 @@ class CAGE(DiffusionPolicy):
             return set()  # random-init weights (tests, presets, ResNet): saved to be reproduced
         return {f"encoder.{name}" for name, p in self.encoder.named_parameters() if not p.requires_grad}
 
-    def prepare_for_inference(self) -> None:
-        """Merge each camera's LoRA into its own copy of the base (faster, more memory)."""
-        if self.uses_dinov2:
+    def prepare_for_inference(self, merge_lora: bool = True) -> None:
+        """The token cache (`DiffusionPolicy.prepare_for_inference`), and with ``merge_lora`` each camera's
+        LoRA merged into its own copy of the base: no LoRA branch, one more copy of the base (1.2 GB for
+        DINOv2-L in float32), one encoder call per camera. Without: one shared base, all cameras' new
+        frames in one call through their adapters."""
+        super().prepare_for_inference()
+        if self.uses_dinov2 and merge_lora:
             self.encoder.merge_adapters()

@@ -96,7 +96,7 @@ class DP(DiffusionPolicy):
 
     def encode_observations(self, batch: dict[str, Any]) -> torch.Tensor:
         """Images (camera -> uint8 (B, T_o, 3, S, S)) -> one feature per camera and frame (B, N * T_o, D)."""
-        features = self.encoder(batch[K.IMAGES])  # (B, N, T_o, 1, D)
+        features = self.image_tokens(batch[K.IMAGES])  # (B, N, T_o, 1, D)
         return rearrange(features, "b n t 1 d -> b (n t) d")
 
     def predict_noise(

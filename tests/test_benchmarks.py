@@ -1,0 +1,37 @@
+"""`make bench`'s scripts keep working: each runs end to end on tiny policies and writes its table."""
+
+from __future__ import annotations
+
+import json
+import runpy
+import sys
+from pathlib import Path
+
+import pytest
+
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+def run_script(name: str, argv: list[str], monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(sys, "argv", [name, *argv])
+    runpy.run_path(str(BENCHMARKS / name), run_name="__main__")
+
+
+def test_latency_compares_the_official_way_with_ours_at_both_intervals(tmp_path, monkeypatch) -> None:
+    run_script("latency.py", ["--smoke", "--repeats", "1", "--out", str(tmp_path)], monkeypatch)
+    record = json.loads((tmp_path / "latency.json").read_text())
+    keys = {"fp32, N=4", "fp32, N=1", "bf16, N=4", "bf16, N=1"}
+    assert set(record["seconds"]["CAGE, official way"]) == keys
+    assert set(record["ratios"]) >= {"CAGE ours / official way", "CAGE / DP (ours)"}
+    assert all(v > 0 for by in record["seconds"].values() for v in by.values())
+    assert "| CAGE, ours |" in (tmp_path / "latency.md").read_text()
+
+
+def test_train_step_reports_time_and_what_the_average_holds(tmp_path, monkeypatch) -> None:
+    run_script("train_step.py", ["--policy", "demo", "--batch", "2", "--steps", "1", "--out", str(tmp_path)],
+               monkeypatch)  # fmt: skip
+    record = json.loads((tmp_path / "train_step_demo_cpu_fp32.json").read_text())
+    (step,) = record["records"]
+    assert step["batch"] == 2 and step["samples_per_s"] > 0
+    # Everything of the demo's CAGE trains (no frozen base): the average holds a copy of all of it.
+    assert step["ema_own_gb"] == pytest.approx(step["trainable_gb"]) == pytest.approx(step["weights_gb"])

@@ -1,0 +1,108 @@
+"""Inference as `cage evaluate` and the deployment runtime run it: cached frame tokens, one encoder call for
+all cameras, keys and values fixed over the DDIM loop; the same actions as the plain path."""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+
+from cage import constants as K
+from cage.data.actions import matrix_to_pose10
+from cage.policies import DP, DiffusionPolicy
+from tests.test_policy_cage import tiny_cage
+
+
+def sliding_windows(policy: DiffusionPolicy, steps: int, interval: int, batch: int = 2):
+    """Observations of ``steps`` control steps, every ``interval``-th one: the last T_o frames of each
+    camera (the first frame repeated before the start), as `ObservationHistory` builds them."""
+    generator = torch.Generator().manual_seed(1)
+    frames = {c: torch.randint(0, 256, (batch, steps, 40, 52, 3), generator=generator, dtype=torch.uint8)
+              for c in policy.cameras}  # fmt: skip
+    reference = torch.eye(4).expand(batch, 4, 4).clone()
+    reference[:, :3, 3] = torch.tensor([0.5, 0.0, 0.2])
+    pose = matrix_to_pose10(reference, torch.full((batch,), 0.05))
+    for step in range(0, steps, interval):
+        index = (torch.arange(step - policy.obs_horizon + 1, step + 1)).clamp(min=0)
+        yield {
+            K.IMAGES: {c: f[:, index] for c, f in frames.items()},
+            K.PROPRIO: pose[:, None].expand(batch, policy.obs_horizon, 10),
+        }
+
+
+def cached_and_plain(policy: DiffusionPolicy, **prepare) -> tuple[DiffusionPolicy, DiffusionPolicy]:
+    plain = copy.deepcopy(policy).eval()
+    plain.prepare_for_inference(**prepare)
+    plain.token_cache = None
+    cached = copy.deepcopy(policy).eval()
+    cached.prepare_for_inference(**prepare)
+    return cached, plain
+
+
+@pytest.mark.parametrize("merge_lora", [True, False])
+def test_cached_cage_predicts_the_plain_actions_and_encodes_each_frame_once(merge_lora: bool) -> None:
+    torch.manual_seed(0)
+    policy = tiny_cage(obs_horizon=3)
+    with torch.no_grad():  # distinct adapters per camera: a frame through the wrong one would show
+        for name, parameter in policy.named_parameters():
+            if "lora_B" in name:
+                parameter.normal_(0.0, 0.2)
+    cached, plain = cached_and_plain(policy, merge_lora=merge_lora)
+    calls = []
+    cached.encoder.register_forward_pre_hook(lambda *_: calls.append("forward"))
+    steps, interval = 7, 1
+    for obs in sliding_windows(policy, steps, interval):
+        noise = torch.randn(2, policy.action_horizon, 10)
+        assert torch.allclose(cached.predict_action(obs, noise=noise), plain.predict_action(obs, noise=noise),
+                              atol=1e-5)  # fmt: skip
+    # Each of the 7 frames of 2 cameras and 2 episodes encoded once; the rest served from the cache.
+    assert cached.token_cache.misses == steps * 2 * 2
+    assert cached.token_cache.hits == steps * 3 * 2 * 2 - steps * 2 * 2
+    assert not calls  # never the whole-window encoder call
+    cached.reset()
+    assert len(cached.token_cache._tokens) == 0
+
+
+def test_unmerged_encoder_takes_every_camera_in_one_call() -> None:
+    policy = tiny_cage().eval()
+    policy.prepare_for_inference(merge_lora=False)
+    calls = []
+    policy.encoder.backbone.base_model.model.register_forward_pre_hook(lambda *_: calls.append(1))
+    frames = {c: torch.randint(0, 256, (3, 3, 28, 28), dtype=torch.uint8) for c in policy.cameras}
+    mixed = policy.encoder.encode_frames(frames)
+    assert len(calls) == 1
+    policy.train()  # training: one call per camera, through each camera's adapter in turn
+    for module in policy.modules():
+        if isinstance(module, torch.nn.Dropout):
+            module.p = 0.0
+    with torch.no_grad():
+        per_camera = policy.encoder.encode_frames(frames)
+    assert len(calls) == 1 + len(policy.cameras)
+    for camera in policy.cameras:
+        assert torch.allclose(mixed[camera], per_camera[camera], atol=1e-6)
+
+
+def test_cached_dp_predicts_the_plain_actions() -> None:
+    torch.manual_seed(0)
+    policy = DP(encoder="cnn", cnn_channels=(8, 8), feature_dim=16, image_size=28, resize_size=32,
+                unet_down_dims=(16, 32), num_inference_steps=3)  # fmt: skip
+    cached, plain = cached_and_plain(policy)
+    for obs in sliding_windows(policy, steps=6, interval=2):
+        noise = torch.randn(2, policy.action_horizon, 10)
+        assert torch.allclose(cached.predict_action(obs, noise=noise), plain.predict_action(obs, noise=noise),
+                              atol=1e-4)  # fmt: skip
+    # T_o = 2, a prediction every 2nd step: windows (0, 0), (1, 2), (3, 4); five frames encoded per camera
+    # and episode, the first window's repeated frame served once from the cache.
+    assert cached.token_cache.misses == 5 * 2 * 2
+    assert cached.token_cache.hits == 3 * 2 * 2 * 2 - 5 * 2 * 2
+
+
+def test_training_never_reads_the_cache() -> None:
+    policy = tiny_cage()
+    policy.prepare_for_inference(merge_lora=False)
+    policy.train()
+    images = {c: torch.randint(0, 256, (2, policy.obs_horizon, 3, 28, 28), dtype=torch.uint8)
+              for c in policy.cameras}  # fmt: skip
+    policy.image_tokens(images)
+    assert policy.token_cache.hits == policy.token_cache.misses == 0

@@ -154,8 +154,8 @@ def test_one_base_serves_every_camera_and_adapters_differ():
         torch.testing.assert_close(before[:, 0], before[:, 1])  # both adapters start as the identity
         randomize_lora_b(encoder, "in_hand")
         after = encoder(images)
-    # Both cameras ran through the very same frozen weight tensor.
-    assert len(calls) == 4 and all(weight is calls[0] for weight in calls)
+    # Both cameras ran through the very same frozen weight tensor, in eval mode in one call per forward.
+    assert len(calls) == 2 and all(weight is calls[0] for weight in calls)
     torch.testing.assert_close(after[:, 0], before[:, 0])
     assert (after[:, 1] - before[:, 1]).abs().max() > 1e-3
 

@@ -14,7 +14,8 @@ timed after the first call (from the second call on, min(N, T_o) frames per came
 
 The policies are built at their paper configurations with random weights (timing does not depend on
 them). Each round times every setting once, in turn, so that a load change on a shared machine affects all
-alike; the table reports medians, in fp32 and under bf16 autocast.
+alike; the table reports medians. In fp32 and under bf16 autocast on a GPU; in fp32 on a CPU unless
+asked (``--precision``).
 
     python benchmarks/latency.py [--repeats 3] [--threads N] [--device cpu] [--out benchmarks/results]
     python benchmarks/latency.py --smoke    # tiny policies, seconds (CI: the script keeps working)
@@ -195,12 +196,12 @@ def settings(policies: dict[str, DiffusionPolicy]) -> dict[str, tuple[DiffusionP
 
 
 def measure(
-    policies: dict[str, DiffusionPolicy], device: torch.device, repeats: int
+    policies: dict[str, DiffusionPolicy], device: torch.device, repeats: int, precisions: list[str]
 ) -> dict[str, dict[str, list[float]]]:
     """Seconds of each timed call per setting, precision and interval, once each history is full."""
     rows = settings(policies)
     results: dict[str, dict[str, list[float]]] = {name: {} for name in rows}
-    for precision in ("fp32", "bf16"):
+    for precision in precisions:
         autocast = torch.autocast(device.type, dtype=torch.bfloat16) if precision == "bf16" else nullcontext()
         for interval in INTERVALS:
             key = f"{precision}, N={interval}"
@@ -224,7 +225,7 @@ def measure(
 def report(samples: dict[str, dict[str, list[float]]], meta: dict) -> tuple[str, dict]:
     """The markdown table (medians, ratios) and the JSON record (every sample)."""
     medians = {name: {k: statistics.median(t) for k, t in by.items()} for name, by in samples.items()}
-    keys = list(next(iter(medians.values())))
+    keys = list(medians["CAGE, official way"])
     load = meta["load_average_1min"]
     rows = [
         f"Inference latency per prediction (`predict_action`, batch 1, {meta['steps']} DDIM steps, a "
@@ -266,15 +267,21 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--smoke", action="store_true", help="tiny policies: checks the script, times nothing"
     )
+    parser.add_argument(
+        "--precision", nargs="+", choices=("fp32", "bf16"), default=None,
+        help="default: fp32 and bf16 on a GPU; fp32 alone on a CPU (without AVX-512 BF16 / AMX, bf16 is "
+        "emulated there and times nothing a deployment would use)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     device = torch.device(args.device)
+    precisions = args.precision or (["fp32", "bf16"] if device.type == "cuda" or args.smoke else ["fp32"])
     if args.threads:
         torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     load_before = os.getloadavg()
     print("building CAGE (DINOv2-L), DP (ResNet-50 x 2) and RISE-lite at full size ...", flush=True)
     policies = {name: policy.to(device) for name, policy in build_policies(args.smoke).items()}
-    samples = measure(policies, device, args.repeats)
+    samples = measure(policies, device, args.repeats, precisions)
     meta = {
         "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "device": torch.cuda.get_device_name(device) if device.type == "cuda" else cpu_name(),

@@ -7,8 +7,9 @@ the policy's crop, normalized actions), the weights random: time and memory do n
 - ``--policy full``: the paper's configuration (DINOv2-L frozen + LoRA, T_o 4, two cameras, 224 crops);
 - ``--policy demo``: make demo's CPU preset (experiments/presets/cpu.yaml + cpu_cnn.yaml).
 
-On a GPU the peak is torch's allocator peak; on CPU the table gives the bytes of what a step holds besides
-activations (weights, the EMA, AdamW's moments, gradients), the part the choices here change.
+On a GPU the peak is torch's allocator peak; on CPU the process's peak resident memory (which only grows:
+run batch sizes in increasing order, and the differences estimate the activations per sample), beside the
+bytes of what a step holds besides activations (weights, the EMA, AdamW's moments).
 
     python benchmarks/train_step.py --policy full --batch 2 --steps 3          # CPU
     python benchmarks/train_step.py --policy full --batch 16 64 --device cuda --precision bf16
@@ -18,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import resource
 import statistics
 import sys
 import time
@@ -112,6 +114,8 @@ def measure(policy: CAGE, batch: int, steps: int, precision: str, device: torch.
     }
     if device.type == "cuda":
         record["peak_allocated_gb"] = torch.cuda.max_memory_allocated(device) / 1e9
+    else:  # the process's peak resident memory so far (Linux: KiB); it only grows, batch after batch
+        record["peak_rss_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e9
     del ema, optimizer
     return record
 
@@ -156,9 +160,9 @@ def main(argv: list[str] | None = None) -> None:
         if r.get("out_of_memory"):
             lines.append(f"| {r['batch']} | {r['precision']} | out of memory | | | | | |")
             continue
-        peak = f"{r['peak_allocated_gb']:.1f}" if "peak_allocated_gb" in r else "-"
+        peak = f"{r.get('peak_allocated_gb', r.get('peak_rss_gb', 0)):.2f}"
         lines.append(
-            f"| {r['batch']} | {r['precision']} | {r['step_s']:.3f} | {r['samples_per_s']:.1f} | "
+            f"| {r['batch']} | {r['precision']} | {r['step_s']:.3f} | {r['samples_per_s']:.3g} | "
             f"{r['weights_gb']:.2f} | {r['ema_own_gb']:.2f} | {r['adam_state_gb']:.2f} | {peak} |"
         )
     table = "\n".join(lines) + "\n"

@@ -30,7 +30,8 @@ def _precision(device: torch.device) -> torch.dtype | None:
 
 
 class FrameTokenCache:
-    """Tokens (L, D) per frame, by content; `tokens` encodes the frames it does not hold, in one call."""
+    """Tokens (L, D) per frame, by content; `tokens` encodes the frames it does not hold in one
+    ``encode_frames`` call (one backbone call per camera, or one for all on a shared DINOv2 base)."""
 
     def __init__(self) -> None:
         self._tokens: dict[tuple, torch.Tensor] = {}

@@ -45,12 +45,14 @@ demo: install
 
 # Inference latency per prediction at full size, the official agent's way against ours (frame-token cache,
 # keys and values once per prediction) at a prediction every 4 and every step, CAGE against DP; then the
-# training step of make demo's preset (batch 32) and of the paper's CAGE (batch 2 on CPU). Tables and JSON
+# training step of make demo's preset (batch 32) and of the paper's CAGE (batch 2 on CPU), and data loading
+# (DemoDataModule against per-window decoding and raw JPEG decode). Tables and JSON
 # go to benchmarks/results/ (about 15 minutes on 2 CPU cores; on a GPU: benchmarks/gpu.sh).
 bench: install
 	$(PY) benchmarks/latency.py
 	$(PY) benchmarks/train_step.py --policy demo --batch 32 --steps 5
 	$(PY) benchmarks/train_step.py --policy full --batch 2 --steps 2
+	$(PY) benchmarks/data_loading.py
 
 # The paper's ablation table (CAGE, - Attn-UNet, - Perceiver, - DINOv2, DP on Transport at L0 and the
 # three L1 shifts): trains and evaluates every member as nested MLflow runs, then writes the table.

@@ -35,3 +35,11 @@ def test_train_step_reports_time_and_what_the_average_holds(tmp_path, monkeypatc
     assert step["batch"] == 2 and step["samples_per_s"] > 0
     # Everything of the demo's CAGE trains (no frozen base): the average holds a copy of all of it.
     assert step["ema_own_gb"] == pytest.approx(step["trainable_gb"]) == pytest.approx(step["weights_gb"])
+
+
+def test_data_loading_compares_the_data_module_with_per_window_decoding(tmp_path, monkeypatch) -> None:
+    argv = ["--episodes", "2", "--frames", "12", "--image_size", "32", "--batch_size", "2", "--batches", "2"]
+    run_script("data_loading.py", [*argv, "--out", str(tmp_path)], monkeypatch)
+    record = json.loads((tmp_path / "data_loading.json").read_text())
+    assert set(record["samples_per_s"]) == {"DemoDataModule", "per-window decode", "raw JPEG decode"}
+    assert all(rate > 0 for rate in record["samples_per_s"].values())

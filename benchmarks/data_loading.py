@@ -1,0 +1,158 @@
+"""Data loading: `DemoDataModule` against a loader that decodes each window's frames, and raw JPEG decode.
+
+All three on the same shards (synthetic episodes written here, two cameras with JPEG frames), in one
+process (samples/s per DataLoader worker), at the paper's window: T_o 4, T_a 20, frames resized to 256,
+224 crops, colour jitter:
+
+- ``DemoDataModule``: each episode's frames decoded and resized once per pass, windows cut from them;
+- per-window: the same stream, augmentation and collation, but every window decodes and resizes its own
+  T_o frames per camera (each frame then T_o times per pass, as a map-style dataset of windows does);
+- raw decode: only JPEG decoding of every frame, as samples/s of one new frame per camera and window (a
+  pass has about one window per frame).
+
+    python benchmarks/data_loading.py [--episodes 12] [--frames 60] [--image_size 320] [--batches 20]
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from PIL import Image
+
+from cage.data.augment import preprocess_frames
+from cage.data.datamodule import DemoDataModule
+from cage.data.shards import iter_records
+from cage.data.sources.synthetic import write_synthetic
+from cage.data.spec import DataSpec
+from cage.data.stream import WindowStream
+from cage.data.windows import DecodedEpisode
+
+SPEC = DataSpec(
+    cameras=("fixed", "in_hand"), obs_horizon=4, action_horizon=20, image_size=224, resize_size=256
+)
+
+
+def decode_jpeg(data: bytes) -> np.ndarray:
+    return np.asarray(Image.open(io.BytesIO(data)).convert("RGB"))
+
+
+class FramesOnDemand:
+    """A camera's frames that decode and resize the rows asked for, each time they are asked for."""
+
+    def __init__(self, jpegs: list[bytes], resize_size: int) -> None:
+        self.jpegs, self.resize_size = jpegs, resize_size
+
+    def __getitem__(self, rows: torch.Tensor) -> torch.Tensor:
+        return preprocess_frames(np.stack([decode_jpeg(self.jpegs[int(r)]) for r in rows]), self.resize_size)
+
+
+class PerWindowStream(WindowStream):
+    """`WindowStream` whose windows decode their own frames (`FramesOnDemand`)."""
+
+    def _decoded_windows(self, part):
+        wanted: dict[int, list[int]] = {}
+        for episode, t in part:
+            wanted.setdefault(episode, []).append(t)
+        keys = {self._entries[e]["key"]: e for e in wanted}
+        for record in iter_records(self.shard_set.shards, set(keys)):
+            index = keys[record["__key__"]]
+            frames, size = self._entries[index]["num_frames"], SPEC.resize_size
+            proprio = torch.from_numpy(np.load(io.BytesIO(record["proprio.npy"])))
+            episode = DecodedEpisode(
+                index=index,
+                images={
+                    c: FramesOnDemand([record[f"rgb.{c}.{t:06d}.jpg"] for t in range(frames)], size)
+                    for c in SPEC.cameras
+                },
+                proprio=proprio,
+                action=torch.from_numpy(np.load(io.BytesIO(record["action.npy"]))),
+                depth={}, depth_scale=1000.0, intrinsics={}, extrinsics={},
+                recorded_frames=torch.arange(frames),
+            )  # fmt: skip
+            for t in wanted[index]:
+                yield episode, t
+
+
+def samples_per_second(loader: Any, batches: int) -> float:
+    iterator = iter(loader)
+    next(iterator)  # warm-up: the first episodes, the augmenter
+    start, samples = time.perf_counter(), 0
+    for _ in range(batches):
+        samples += len(next(iterator)["action"])
+    return samples / (time.perf_counter() - start)
+
+
+def raw_decode(shards: Path, limit: int) -> float:
+    """JPEG frames decoded per second (every camera), over the first ``limit`` frames of the shards."""
+    jpegs = [v for record in iter_records(sorted(shards.glob("*.tar"))) for k, v in record.items()
+             if k.startswith("rgb.") and k.endswith(".jpg")][:limit]  # fmt: skip
+    start = time.perf_counter()
+    for data in jpegs:
+        decode_jpeg(data)
+    return len(jpegs) / (time.perf_counter() - start)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--episodes", type=int, default=12)
+    parser.add_argument("--frames", type=int, default=60)
+    parser.add_argument("--image_size", type=int, default=320, help="side of the recorded frames")
+    parser.add_argument("--batch_size", type=int, default=16)
+    parser.add_argument("--batches", type=int, default=20, help="timed batches per loader")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (one loader worker's share)")
+    parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    with tempfile.TemporaryDirectory() as tmp:
+        shards = Path(tmp) / "shards"
+        print(f"writing {args.episodes} synthetic episodes, {args.frames} frames at {args.image_size} px")
+        write_synthetic(str(shards), args.episodes, args.frames, args.image_size, seed=0)
+        datamodule = DemoDataModule(str(shards), batch_size=args.batch_size, num_workers=0, val_episodes=0,
+                                    spec=SPEC)  # fmt: skip
+        datamodule.setup("fit")
+        ours = datamodule.train_dataloader()
+        stream = datamodule.train_set
+        per_window = PerWindowStream(
+            stream.shard_set, stream.episodes, SPEC, stream.codec, args.batch_size,
+            shuffle=True, augmenter=stream.augmenter, seed=stream.seed,
+        )  # fmt: skip
+        torch_loader = torch.utils.data.DataLoader(per_window, batch_size=None, num_workers=0)
+        rates = {
+            "DemoDataModule": samples_per_second(ours, args.batches),
+            "per-window decode": samples_per_second(torch_loader, args.batches),
+            "raw JPEG decode": raw_decode(shards, args.batches * args.batch_size * len(SPEC.cameras))
+            / len(SPEC.cameras),
+        }
+    ratios = {
+        "DemoDataModule / per-window": rates["DemoDataModule"] / rates["per-window decode"],
+        "DemoDataModule / raw decode": rates["DemoDataModule"] / rates["raw JPEG decode"],
+    }
+    lines = [
+        f"Data loading, samples/s in one process ({args.threads} torch thread), T_o 4, 2 cameras, "
+        f"{args.image_size} px JPEG frames -> 256 -> 224 crops, colour jitter, batch {args.batch_size}.",
+        "",
+        "| loader | samples/s |",
+        "|---|---:|",
+        *(f"| {name} | {rate:.1f} |" for name, rate in rates.items()),
+        "",
+        *(f"{name}: {value:.2f}" for name, value in ratios.items()),
+    ]
+    table = "\n".join(lines) + "\n"
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "data_loading.md").write_text(table)
+    record = {**vars(args), "out": str(args.out), "samples_per_s": rates, "ratios": ratios}
+    (args.out / "data_loading.json").write_text(json.dumps(record, indent=2))
+    print(table)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

@@ -26,12 +26,13 @@ from cage.data.datamodule import DemoDataModule
 from cage.data.shards import iter_episodes, resolve_shards, write_shards
 from cage.data.sources.synthetic import synthetic_episodes
 from cage.evaluation.replay import replay_episode
-from cage.policies import CAGE, DiffusionPolicy
+from cage.policies import CAGE, DP, DiffusionPolicy
 
 EPISODES, FRAMES, IMAGE_SIZE, COPIES = 2, 12, 16, 2
 ACTION_HORIZON = 8
-# How many times closer to the demonstrated chunks than the stay-where-you-are chunk (mean xyz error).
-HOLD_RATIO = 3.0
+# How many times closer to the demonstrated chunks than the stay-where-you-are chunk (mean xyz error), per
+# policy: CAGE measured 3.8; DP 5.5, and 3.2 with actions cut one frame early (checked by hand).
+HOLD_RATIO = {"cage": 3.0, "dp": 4.0}
 
 COMMON = dict(
     action_horizon=ACTION_HORIZON,
@@ -41,10 +42,11 @@ COMMON = dict(
     lr=3e-3,
 )
 TINY_UNET = dict(unet_down_dims=(32, 64), unet_step_embed_dim=32)
-# name -> (a tiny policy, training steps). DP (with `encoder: cnn`) and RISE-lite at this size came only
-# 1.2 times closer than holding still after 800 steps (CAGE: 4.8): they are not here until a setup that
-# fits them in this budget is found.
-POLICIES: dict[str, tuple[Callable[[], DiffusionPolicy], int]] = {
+# name -> (a tiny policy, training steps, side of the recorded frames). DP reads no proprioception: at 16 px
+# (a 3 x 3 keypoint map) it came only 1.2 times closer than holding still after 800 steps, at 32 px 2.5
+# times after 800 and 5.5 after 1,200. RISE-lite is not here until a setup that fits it in this budget is
+# found.
+POLICIES: dict[str, tuple[Callable[[], DiffusionPolicy], int, int]] = {
     # make demo's CAGE at a tiny size: keypoint CNN, causal perceiver, Attn-UNet.
     "cage": (
         lambda: CAGE(
@@ -61,17 +63,39 @@ POLICIES: dict[str, tuple[Callable[[], DiffusionPolicy], int]] = {
             unet_heads=2,
         ),
         800,
+        IMAGE_SIZE,
+    ),
+    # make demo's DP baseline at a tiny size: keypoint CNN per camera, FiLM UNet, no proprioception.
+    "dp": (
+        lambda: DP(
+            **COMMON,
+            obs_horizon=2,
+            **TINY_UNET,
+            image_size=2 * IMAGE_SIZE - 4,
+            resize_size=2 * IMAGE_SIZE,
+            encoder="cnn",
+            cnn_channels=(16, 16, 16),
+            feature_dim=32,
+        ),
+        1200,
+        2 * IMAGE_SIZE,
     ),
 }
 
 
 @pytest.fixture(scope="module")
-def demos(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A few short synthetic demonstrations, each recorded ``COPIES`` times."""
-    episodes = list(synthetic_episodes(EPISODES, frames_per_episode=FRAMES, image_size=IMAGE_SIZE, seed=7))
-    out = tmp_path_factory.mktemp("learning") / "shards"
-    write_shards(episodes * COPIES, out, progress=False)
-    return out
+def demos(tmp_path_factory: pytest.TempPathFactory) -> Callable[[int], Path]:
+    """A few short synthetic demonstrations at a given frame size, each recorded ``COPIES`` times."""
+    written: dict[int, Path] = {}
+
+    def shards(image_size: int) -> Path:
+        if image_size not in written:
+            episodes = synthetic_episodes(EPISODES, frames_per_episode=FRAMES, image_size=image_size, seed=7)
+            written[image_size] = tmp_path_factory.mktemp("learning") / f"shards-{image_size}"
+            write_shards(list(episodes) * COPIES, written[image_size], progress=False)
+        return written[image_size]
+
+    return shards
 
 
 def fit(policy: DiffusionPolicy, shards: Path, steps: int) -> DiffusionPolicy:
@@ -96,11 +120,12 @@ def fit(policy: DiffusionPolicy, shards: Path, steps: int) -> DiffusionPolicy:
 
 
 @pytest.mark.parametrize("name", list(POLICIES))
-def test_policy_fits_its_demonstrations(name: str, demos: Path) -> None:
-    make, steps = POLICIES[name]
+def test_policy_fits_its_demonstrations(name: str, demos: Callable[[int], Path]) -> None:
+    make, steps, image_size = POLICIES[name]
     L.seed_everything(0)
-    policy = fit(make(), demos, steps)
-    shard_set = resolve_shards(demos)
+    shards = demos(image_size)
+    policy = fit(make(), shards, steps)
+    shard_set = resolve_shards(shards)
     replays = [
         replay_episode(policy, episode, shard_set.manifest["depth_scale"])
         for entry, episode in iter_episodes(shard_set)
@@ -108,6 +133,6 @@ def test_policy_fits_its_demonstrations(name: str, demos: Path) -> None:
     ]
     policy_error = np.mean([r.xyz_error for r in replays])
     hold_error = np.mean([r.hold_error for r in replays])
-    assert policy_error * HOLD_RATIO < hold_error, (
+    assert policy_error * HOLD_RATIO[name] < hold_error, (
         f"{name}: {policy_error=:.4f} m against {hold_error=:.4f} m"
     )

@@ -184,7 +184,7 @@ def timed(fn: Callable[[], object], device: torch.device) -> float:
 
 def settings(policies: dict[str, DiffusionPolicy]) -> dict[str, tuple[DiffusionPolicy, bool]]:
     """Row name -> (policy, run the official way)."""
-    rows = {
+    return {
         "CAGE, official way": (policies["CAGE"], True),
         "CAGE, ours": (policies["CAGE"], False),
         "CAGE, ours, one base": (policies["CAGE, one base"], False),
@@ -192,7 +192,6 @@ def settings(policies: dict[str, DiffusionPolicy]) -> dict[str, tuple[DiffusionP
         "DP, ours": (policies["DP"], False),
         "RISE-lite": (policies["RISE-lite"], False),
     }
-    return rows
 
 
 def measure(

@@ -77,8 +77,8 @@ class CAGE(DiffusionPolicy):
         lora_alpha: LoRA alpha (rsLoRA scaling alpha / sqrt(rank)).
         lora_dropout: LoRA dropout.
         train_backbone: train DINOv2's shared base too (the paper freezes it; for random-init bases).
-        gradient_checkpointing: recompute DINOv2's activations in the backward pass (less memory, ~1/3
-            more encoder time; the same gradients).
+        gradient_checkpointing: recompute DINOv2's activations in the backward pass (the same gradients;
+            full size on CPU: 1/3 of the activation memory for 1.4x the step time, benchmarks/train_step.py).
         resnet: ResNet of the "resnet" encoder ("resnet18" / "resnet34" / "resnet50"; DP in CAGE: 50).
         cnn_channels: layer widths of the "cnn" encoder.
         perceiver_layers: causal self-attention blocks after the cross-attention block.

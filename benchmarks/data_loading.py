@@ -4,13 +4,17 @@ All three on the same shards (synthetic episodes written here, two cameras with 
 process (samples/s per DataLoader worker), at the paper's window: T_o 4, T_a 20, frames resized to 256,
 224 crops, colour jitter:
 
-- ``DemoDataModule``: each episode's frames decoded and resized once per pass, windows cut from them;
+- ``DemoDataModule``: each episode's frames decoded and resized once per pass, windows cut from them,
+  augmented in the loader (``augment_on="loader"``, what a CPU fit does);
+- ``DemoDataModule``, augmentation after the transfer (``augment_on="device"``, what a GPU fit does): the
+  loader only decodes; the augmentation's own cost per batch on ``--device`` is reported beside it;
 - per-window: the same stream, augmentation and collation, but every window decodes and resizes its own
   T_o frames per camera (each frame then T_o times per pass, as a map-style dataset of windows does);
 - raw decode: only JPEG decoding of every frame, as samples/s of one new frame per camera and window (a
   pass has about one window per frame).
 
-    python benchmarks/data_loading.py [--episodes 12] [--frames 60] [--image_size 320] [--batches 20]
+    python benchmarks/data_loading.py [--episodes 12] [--frames 60] [--image_size 320]
+        [--device cuda]
 """
 
 from __future__ import annotations
@@ -51,7 +55,7 @@ class FramesOnDemand:
     def __init__(self, jpegs: list[bytes], resize_size: int) -> None:
         self.jpegs, self.resize_size = jpegs, resize_size
 
-    def __getitem__(self, rows: torch.Tensor) -> torch.Tensor:
+    def index_select(self, dim: int, rows: torch.Tensor) -> torch.Tensor:
         return preprocess_frames(np.stack([decode_jpeg(self.jpegs[int(r)]) for r in rows]), self.resize_size)
 
 
@@ -82,13 +86,36 @@ class PerWindowStream(WindowStream):
                 yield episode, t
 
 
-def samples_per_second(loader: Any, batches: int) -> float:
-    iterator = iter(loader)
-    next(iterator)  # warm-up: the first episodes, the augmenter
-    start, samples = time.perf_counter(), 0
-    for _ in range(batches):
-        samples += len(next(iterator)["action"])
+def samples_per_second(loader: Any) -> float:
+    """Samples per second over one whole pass, from the start: the shuffle buffer fills with decoded
+    episodes before the first batch, so a pass timed from its first batch on would skip the decoding."""
+    start = time.perf_counter()
+    samples = sum(len(batch["action"]) for batch in loader)
     return samples / (time.perf_counter() - start)
+
+
+def augmentation_ms_per_batch(datamodule: DemoDataModule, device: str, batches: int) -> float:
+    """Milliseconds of `DemoDataModule.on_after_batch_transfer` per batch already on ``device``."""
+    iterator = iter(datamodule.train_dataloader())
+    moved = [_to(next(iterator), device) for _ in range(batches + 1)]
+    datamodule.on_after_batch_transfer(moved.pop(), 0)  # warm-up
+    _synchronize(device)
+    start = time.perf_counter()
+    for batch in moved:
+        datamodule.on_after_batch_transfer(batch, 0)
+    _synchronize(device)
+    return (time.perf_counter() - start) / batches * 1000.0
+
+
+def _to(batch: Any, device: str) -> Any:
+    if isinstance(batch, dict):
+        return {key: _to(value, device) for key, value in batch.items()}
+    return batch.to(device) if isinstance(batch, torch.Tensor) else batch
+
+
+def _synchronize(device: str) -> None:
+    if torch.device(device).type == "cuda":
+        torch.cuda.synchronize()
 
 
 def raw_decode(shards: Path, limit: int) -> float:
@@ -107,8 +134,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--frames", type=int, default=60)
     parser.add_argument("--image_size", type=int, default=320, help="side of the recorded frames")
     parser.add_argument("--batch_size", type=int, default=16)
-    parser.add_argument("--batches", type=int, default=20, help="timed batches per loader")
+    parser.add_argument("--batches", type=int, default=20, help="batches the device augmentation is timed on")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (one loader worker's share)")
+    parser.add_argument("--device", default="cpu", help="where augment_on='device' augments (cpu, cuda)")
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -116,25 +144,36 @@ def main(argv: list[str] | None = None) -> None:
         shards = Path(tmp) / "shards"
         print(f"writing {args.episodes} synthetic episodes, {args.frames} frames at {args.image_size} px")
         write_synthetic(str(shards), args.episodes, args.frames, args.image_size, seed=0)
-        datamodule = DemoDataModule(str(shards), batch_size=args.batch_size, num_workers=0, val_episodes=0,
-                                    spec=SPEC)  # fmt: skip
-        datamodule.setup("fit")
-        ours = datamodule.train_dataloader()
-        stream = datamodule.train_set
+        datamodules = {
+            where: DemoDataModule(str(shards), batch_size=args.batch_size, num_workers=0, val_episodes=0,
+                                  spec=SPEC, augment_on=where)
+            for where in ("loader", "device")
+        }  # fmt: skip
+        for datamodule in datamodules.values():
+            datamodule.setup("fit")
+        stream = datamodules["loader"].train_set
         per_window = PerWindowStream(
             stream.shard_set, stream.episodes, SPEC, stream.codec, args.batch_size,
             shuffle=True, augmenter=stream.augmenter, seed=stream.seed,
         )  # fmt: skip
         torch_loader = torch.utils.data.DataLoader(per_window, batch_size=None, num_workers=0)
         rates = {
-            "DemoDataModule": samples_per_second(ours, args.batches),
-            "per-window decode": samples_per_second(torch_loader, args.batches),
-            "raw JPEG decode": raw_decode(shards, args.batches * args.batch_size * len(SPEC.cameras))
+            "DemoDataModule, augmenting in the loader": samples_per_second(
+                datamodules["loader"].train_dataloader()
+            ),
+            "DemoDataModule, augmenting on the device (the loader's part)": samples_per_second(
+                datamodules["device"].train_dataloader()
+            ),
+            "per-window decode": samples_per_second(torch_loader),
+            "raw JPEG decode": raw_decode(shards, args.episodes * args.frames * len(SPEC.cameras))
             / len(SPEC.cameras),
         }
+        augmentation_ms = augmentation_ms_per_batch(datamodules["device"], args.device, args.batches)
+    loader, device = (rates[name] for name in list(rates)[:2])
     ratios = {
-        "DemoDataModule / per-window": rates["DemoDataModule"] / rates["per-window decode"],
-        "DemoDataModule / raw decode": rates["DemoDataModule"] / rates["raw JPEG decode"],
+        "DemoDataModule (device augmentation) / per-window": device / rates["per-window decode"],
+        "DemoDataModule (device augmentation) / raw decode": device / rates["raw JPEG decode"],
+        "DemoDataModule (loader augmentation) / per-window": loader / rates["per-window decode"],
     }
     lines = [
         f"Data loading, samples/s in one process ({args.threads} torch thread), T_o 4, 2 cameras, "
@@ -144,12 +183,21 @@ def main(argv: list[str] | None = None) -> None:
         "|---|---:|",
         *(f"| {name} | {rate:.1f} |" for name, rate in rates.items()),
         "",
+        f"Augmentation after the transfer, on {args.device}: {augmentation_ms:.1f} ms per batch of "
+        f"{args.batch_size} ({args.batch_size / augmentation_ms * 1000:.0f} samples/s).",
+        "",
         *(f"{name}: {value:.2f}" for name, value in ratios.items()),
     ]
     table = "\n".join(lines) + "\n"
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "data_loading.md").write_text(table)
-    record = {**vars(args), "out": str(args.out), "samples_per_s": rates, "ratios": ratios}
+    record = {
+        **vars(args),
+        "out": str(args.out),
+        "samples_per_s": rates,
+        "ratios": ratios,
+        "device_augmentation_ms_per_batch": augmentation_ms,
+    }
     (args.out / "data_loading.json").write_text(json.dumps(record, indent=2))
     print(table)
 

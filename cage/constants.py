@@ -14,6 +14,10 @@ T_a: action horizon, S: the policy's image size):
 - ``REFERENCE_POSE``: float32 (B, 4, 4), absolute TCP pose at the last observation step, in the robot
   frame, or in the camera frame named by the policy's ``DataSpec.action_frame`` (as proprio and actions).
 - ``EPISODE_INDEX``, ``FRAME_INDEX``: int64 (B,), where the window's last observation comes from.
+
+With augmentation after the transfer to the device (``DemoDataModule(augment_on="device")``), a training
+batch leaves the loader with ``IMAGES`` at the stored side R (B, T_o, 3, R, R) and ``AUGMENT_SEED``, a list
+of B Python ints; `DemoDataModule.on_after_batch_transfer` augments and crops them to S and drops the key.
 """
 
 IMAGES = "images"
@@ -26,6 +30,7 @@ ACTION_IS_PAD = "action_is_pad"
 REFERENCE_POSE = "reference_pose"
 EPISODE_INDEX = "episode_index"
 FRAME_INDEX = "frame_index"
+AUGMENT_SEED = "augment_seed"
 
 # xyz (3) + rot6d (6) + gripper width (1), for both actions and proprioception.
 ACTION_DIM = 10

@@ -41,5 +41,8 @@ def test_data_loading_compares_the_data_module_with_per_window_decoding(tmp_path
     argv = ["--episodes", "2", "--frames", "12", "--image_size", "32", "--batch_size", "2", "--batches", "2"]
     run_script("data_loading.py", [*argv, "--out", str(tmp_path)], monkeypatch)
     record = json.loads((tmp_path / "data_loading.json").read_text())
-    assert set(record["samples_per_s"]) == {"DemoDataModule", "per-window decode", "raw JPEG decode"}
+    assert [name.split(",")[0] for name in record["samples_per_s"]] == [
+        "DemoDataModule", "DemoDataModule", "per-window decode", "raw JPEG decode"
+    ]  # fmt: skip
     assert all(rate > 0 for rate in record["samples_per_s"].values())
+    assert record["device_augmentation_ms_per_batch"] > 0

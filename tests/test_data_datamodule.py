@@ -16,6 +16,7 @@ import torch
 from cage.constants import (
     ACTION,
     ACTION_IS_PAD,
+    AUGMENT_SEED,
     DEPTH,
     EPISODE_INDEX,
     EXTRINSICS,
@@ -312,6 +313,8 @@ class _RecordingModule(L.LightningModule):
     def training_step(self, batch, batch_idx):
         windows = zip(batch[EPISODE_INDEX].tolist(), batch[FRAME_INDEX].tolist(), strict=True)
         self.seen[("train", self.current_epoch)].extend(windows)
+        self.seen["train keys"].extend(batch)
+        self.seen["train image sides"].extend(x.shape[-1] for x in batch[IMAGES].values())
         return torch.nn.functional.mse_loss(self.layer(batch[PROPRIO]), batch[PROPRIO])
 
     def validation_step(self, batch, batch_idx):
@@ -342,6 +345,51 @@ def test_fit_takes_spec_from_the_policy_and_epochs_from_the_trainer(shard_dir):
         assert sorted(module.seen[("train", epoch)]) == sorted(everything)
         assert set(module.seen[("val", epoch)]) == val
     assert module.seen[("train", 0)] != module.seen[("train", 1)]
+    assert datamodule.train_set.augment_in_loader  # "auto" on a CPU trainer: in the loader workers
+    assert set(module.seen["train image sides"]) == {SPEC.image_size}
+
+
+def test_augmentation_after_the_transfer_gives_the_loaders_batches(shard_dir):
+    options = dict(val_episodes=0, geometric_augmentation=True, color_jitter=True)
+    in_loader = make_datamodule(shard_dir, augment_on="loader", **options)
+    on_device = make_datamodule(shard_dir, augment_on="device", **options)
+    pairs = list(zip(in_loader.train_dataloader(), on_device.train_dataloader(), strict=True))
+    for expected, batch in pairs:
+        assert {x.shape[-1] for x in batch[IMAGES].values()} == {SPEC.resize_size}  # the workers only decode
+        assert len(batch[AUGMENT_SEED]) == len(batch[ACTION])
+        batch = on_device.on_after_batch_transfer(batch, dataloader_idx=0)
+        assert AUGMENT_SEED not in batch and batch.keys() == expected.keys()
+        for camera, images in expected[IMAGES].items():
+            assert torch.equal(batch[IMAGES][camera], images), camera
+        assert torch.equal(batch[ACTION], expected[ACTION])
+    plain = make_datamodule(shard_dir, val_episodes=0, color_jitter=False).train_dataloader()
+    assert not all(  # there was augmentation to move
+        torch.equal(p[IMAGES]["fixed"], e[IMAGES]["fixed"]) for p, (e, _) in zip(plain, pairs, strict=True)
+    )
+    with pytest.raises(ValueError, match="one seed per sample: 1 seeds"):
+        on_device.train_set.augmenter.augment_batch(pairs[0][0][IMAGES], [0])
+
+
+@pytest.mark.filterwarnings("ignore:Your `IterableDataset` has `__len__` defined")
+def test_a_fit_augmenting_on_the_device_trains_on_cropped_images(shard_dir):
+    module = _RecordingModule()
+    datamodule = DemoDataModule(
+        str(shard_dir), batch_size=8, num_workers=0, val_episodes=1, augment_on="device"
+    )
+    trainer = L.Trainer(
+        max_steps=2,
+        accelerator="cpu",
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        num_sanity_val_steps=0,
+    )
+    trainer.fit(module, datamodule=datamodule)
+    assert set(module.seen["train image sides"]) == {SPEC.image_size}
+    assert AUGMENT_SEED not in module.seen["train keys"]
+    with pytest.raises(ValueError, match="augment_on must be"):
+        DemoDataModule(str(shard_dir), augment_on="gpu")
 
 
 def _pose(x=0.0, yaw=0.0, width=0.08):

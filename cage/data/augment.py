@@ -9,7 +9,7 @@ augmentation depends only on its seed, not on which rank or worker produced it.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from typing import Literal
 
 import numpy as np
@@ -60,7 +60,8 @@ def preprocess_chw(frames: torch.Tensor, resize_size: int) -> torch.Tensor:
     square = center_crop(frames, side)
     if side == resize_size:
         return square.contiguous()
-    return F.resize(square, [resize_size, resize_size], antialias=True)
+    # The resize returns channels-last memory; windows copy whole frames out of it, fast when contiguous.
+    return F.resize(square, [resize_size, resize_size], antialias=True).contiguous()
 
 
 def preprocess_frames(frames: np.ndarray | torch.Tensor, resize_size: int) -> torch.Tensor:
@@ -202,6 +203,24 @@ class Augmenter:
             # once per call, so every image of the sample gets the same jitter.
             jittered = self.color(torch.cat(list(out.values())))
         return dict(zip(out, jittered.split([x.shape[0] for x in out.values()]), strict=True))
+
+    def augment_batch(
+        self, images: Mapping[str, torch.Tensor], seeds: Sequence[int]
+    ) -> dict[str, torch.Tensor]:
+        """Augment a collated batch where it lies (e.g. on the GPU): each sample as `__call__` with its seed.
+
+        Args:
+            images: camera -> uint8 (B, T_o, 3, R, R).
+            seeds: the B samples' seeds.
+
+        Returns:
+            camera -> uint8 (B, T_o, 3, S, S), equal to augmenting each sample in the loader.
+        """
+        if any(len(x) != len(seeds) for x in images.values()):
+            shapes = {camera: tuple(x.shape) for camera, x in images.items()}
+            raise ValueError(f"need one seed per sample: {len(seeds)} seeds for images {shapes}")
+        samples = [self({c: x[i] for c, x in images.items()}, seed) for i, seed in enumerate(seeds)]
+        return {camera: torch.stack([s[camera] for s in samples]) for camera in images}
 
 
 def sample_seed(*parts: int) -> int:

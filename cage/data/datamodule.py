@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, Literal
 
 import lightning as L
 import numpy as np
@@ -18,6 +18,7 @@ import torch
 from lightning.pytorch.utilities import rank_zero_info
 from torch.utils.data import DataLoader
 
+from cage.constants import AUGMENT_SEED, IMAGES
 from cage.data.actions import ActionCodec
 from cage.data.augment import Augmenter
 from cage.data.manifest import (
@@ -90,6 +91,11 @@ class DemoDataModule(L.LightningDataModule):
             half of the loader's time on 2 CPU cores.
         geometric_augmentation: random perspective + resized crop on ``geometric_cameras`` in training.
         geometric_cameras: cameras that get the geometric augmentation (the fixed ones).
+        augment_on: where training augmentation runs. "loader": in the DataLoader workers, per sample;
+            "device": after the batch is moved to the training device (`on_after_batch_transfer`), per
+            sample with the same seeds, so the batches are the same: the workers only decode, and the
+            colour jitter, which bounds a worker at ~30 samples/s on a CPU core at 224 px (`make bench`),
+            runs on the GPU; "auto": "device" when training on a GPU, "loader" otherwise.
         workspace_low: (x, y, z) lower corner of the normalization box in metres, in the frame the poses
             are served in (``spec.action_frame``: a camera's); None: the xyz range of proprio and actions
             in the manifest statistics, widened by 5 cm on each side (for a camera frame: the axis-aligned
@@ -117,6 +123,7 @@ class DemoDataModule(L.LightningDataModule):
         hue_jitter: float = 0.1,
         geometric_augmentation: bool = False,
         geometric_cameras: Sequence[str] = ("fixed",),
+        augment_on: Literal["auto", "loader", "device"] = "auto",
         workspace_low: list[float] | None = None,
         workspace_high: list[float] | None = None,
         width_max: float | None = None,
@@ -136,6 +143,8 @@ class DemoDataModule(L.LightningDataModule):
                 "frame_filter_thresholds must be 3 values >= 0 (translation m, rotation rad, width m), got "
                 f"{frame_filter_thresholds}"
             )
+        if augment_on not in ("auto", "loader", "device"):
+            raise ValueError(f"augment_on must be 'auto', 'loader' or 'device', got {augment_on!r}")
         if (workspace_low is None) != (workspace_high is None):
             raise ValueError(
                 f"give both workspace_low and workspace_high or neither: {workspace_low=} {workspace_high=}"
@@ -146,6 +155,7 @@ class DemoDataModule(L.LightningDataModule):
         self.color_jitter, self.hue_jitter = color_jitter, hue_jitter
         self.geometric_augmentation = geometric_augmentation
         self.geometric_cameras = tuple(geometric_cameras)
+        self.augment_on = augment_on
         self.workspace_low, self.workspace_high, self.width_max = workspace_low, workspace_high, width_max
         self.reach = reach
         self.shuffle_buffer, self.seed, self.spec = shuffle_buffer, seed, spec
@@ -200,10 +210,24 @@ class DemoDataModule(L.LightningDataModule):
             shuffle=True,
             shuffle_buffer=self.shuffle_buffer,
             augmenter=augmenter,
+            augment_in_loader=self._augment_where() == "loader",
             seed=self.seed,
             **common,
         )
         self.val_set = WindowStream(shard_set, val, seed=self.seed, **common) if val else None
+
+    def _augment_where(self) -> str:
+        if self.augment_on != "auto":
+            return self.augment_on
+        device = getattr(getattr(self.trainer, "strategy", None), "root_device", None)
+        return "device" if device is not None and device.type == "cuda" else "loader"
+
+    def on_after_batch_transfer(self, batch: Any, dataloader_idx: int) -> Any:
+        """Augment a training batch on its device when the loader left it to us (``augment_on``)."""
+        if isinstance(batch, dict) and AUGMENT_SEED in batch:
+            seeds = batch.pop(AUGMENT_SEED)
+            batch[IMAGES] = self._require(self.train_set).augmenter.augment_batch(batch[IMAGES], seeds)
+        return batch
 
     def train_dataloader(self) -> DataLoader:
         return self._loader(self._require(self.train_set))

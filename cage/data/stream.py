@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
-from cage.constants import IMAGES
+from cage.constants import AUGMENT_SEED, IMAGES
 from cage.data.actions import ActionCodec
 from cage.data.augment import Augmenter, center_crop, sample_seed
 from cage.data.manifest import ShardSet
@@ -58,6 +58,8 @@ class WindowStream(IterableDataset):
         shuffle: permute episodes per epoch and shuffle windows (training); otherwise in episode order.
         shuffle_buffer: windows held by the streaming shuffle of each worker.
         augmenter: training augmentation; None for the validation centre crop.
+        augment_in_loader: apply ``augmenter`` here; False serves the uncropped frames with each window's
+            seed (``AUGMENT_SEED``), for `Augmenter.augment_batch` after the transfer to the device.
         seed: base seed of episode permutations, shuffles and augmentation.
         frames: episode -> the recorded frames it is made of (those a frame filter keeps, increasing):
             windows are anchored at them and run over them; None keeps every frame.
@@ -76,6 +78,7 @@ class WindowStream(IterableDataset):
         shuffle: bool = False,
         shuffle_buffer: int = 1000,
         augmenter: Augmenter | None = None,
+        augment_in_loader: bool = True,
         seed: int = 42,
         frames: Mapping[int, np.ndarray] | None = None,
     ) -> None:
@@ -92,7 +95,8 @@ class WindowStream(IterableDataset):
         self.episodes = sorted(episodes)
         self.batch_size, self.rank, self.world_size = batch_size, rank, world_size
         self.shuffle, self.shuffle_buffer = shuffle, shuffle_buffer
-        self.augmenter, self.seed, self.frames = augmenter, seed, frames
+        self.augmenter, self.augment_in_loader = augmenter, augment_in_loader
+        self.seed, self.frames = seed, frames
         self.epoch = 0
         self._entries = entries
         self._paths = {path.name: path for path in shard_set.shards}
@@ -158,11 +162,13 @@ class WindowStream(IterableDataset):
         sample = episode.window(t, self.spec)
         if self.augmenter is None:
             sample[IMAGES] = {c: center_crop(x, self.spec.image_size) for c, x in sample[IMAGES].items()}
+            return sample
+        # Seeded by the window, not by the worker: augmentation does not depend on the rank/worker layout.
+        seed = sample_seed(self.seed, self.epoch, episode.index, t)
+        if self.augment_in_loader:
+            sample[IMAGES] = self.augmenter(sample[IMAGES], seed)
         else:
-            # Seeded by the window, not by the worker: augmentation does not depend on the rank/worker layout.
-            sample[IMAGES] = self.augmenter(
-                sample[IMAGES], sample_seed(self.seed, self.epoch, episode.index, t)
-            )
+            sample[AUGMENT_SEED] = seed
         return sample
 
 

@@ -22,6 +22,7 @@ import torch
 from cage.constants import (
     ACTION,
     ACTION_IS_PAD,
+    AUGMENT_SEED,
     DEPTH,
     EPISODE_INDEX,
     EXTRINSICS,
@@ -174,7 +175,7 @@ class DecodedEpisode:
         rows = torch.from_numpy(np.asarray(frames, dtype=np.int64))
         return replace(
             self,
-            images={c: x[rows] for c, x in self.images.items()},
+            images={c: x.index_select(0, rows) for c, x in self.images.items()},
             proprio=self.proprio[rows],
             action=self.action[rows],
             depth={c: d[rows.numpy()] for c, d in self.depth.items()},
@@ -199,7 +200,8 @@ class DecodedEpisode:
         obs, act, is_pad = window_indices(self.num_frames, t, spec.obs_horizon, spec.action_horizon)
         obs_t, act_t = torch.from_numpy(obs), torch.from_numpy(act)
         sample: dict[str, Any] = {
-            IMAGES: {camera: frames[obs_t] for camera, frames in self.images.items()},
+            # index_select copies whole frames; advanced indexing of uint8 runs ~15x slower per byte.
+            IMAGES: {camera: frames.index_select(0, obs_t) for camera, frames in self.images.items()},
             PROPRIO: self.proprio[obs_t],
             ACTION: self.action[act_t],
             ACTION_IS_PAD: torch.from_numpy(is_pad),
@@ -225,7 +227,8 @@ def collate_windows(samples: Sequence[dict[str, Any]], codec: ActionCodec) -> di
     to it, as in the official code.
 
     Args:
-        samples: windows whose ``IMAGES`` are already cropped to S.
+        samples: windows whose ``IMAGES`` are already cropped to S, or still at R with their
+            ``AUGMENT_SEED`` (augmentation after the transfer to the device).
         codec: the normalization.
 
     Returns:
@@ -250,6 +253,8 @@ def collate_windows(samples: Sequence[dict[str, Any]], codec: ActionCodec) -> di
     for key in (DEPTH, INTRINSICS, EXTRINSICS):
         if key in first:
             batch[key] = {c: torch.stack([s[key][c] for s in samples]) for c in first[key]}
+    if AUGMENT_SEED in first:
+        batch[AUGMENT_SEED] = [s[AUGMENT_SEED] for s in samples]  # ints: no device copy, no sync to read
     return batch
 
 

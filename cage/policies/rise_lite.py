@@ -46,7 +46,6 @@ class RISELite(DiffusionPolicy):
         voxel_size: first-level voxel side in metres (RISE: 5 mm).
         point_strides: cell-size factor of each pooling level (product 32: 16 cm tokens, RISE's stride).
         point_channels: feature width after each pooling level.
-        point_stem_channels: hidden and output width of the per-voxel MLP on (xyz, rgb).
         max_tokens: most tokens per cloud (RISE: 100).
         token_dim: token and transformer width d (512).
         transformer_heads: attention heads (8).
@@ -71,7 +70,6 @@ class RISELite(DiffusionPolicy):
         voxel_size: float = 0.005,
         point_strides: Sequence[int] = (4, 2, 2, 2),
         point_channels: Sequence[int] = (128, 256, 512, 512),
-        point_stem_channels: Sequence[int] = (64, 128),
         max_tokens: int = 100,
         token_dim: int = 512,
         transformer_heads: int = 8,
@@ -103,7 +101,6 @@ class RISELite(DiffusionPolicy):
             voxel_size=voxel_size,
             strides=point_strides,
             channels=point_channels,
-            stem_channels=point_stem_channels,
             max_tokens=max_tokens,
         )
         # 2. Transformer: the tokens, read out by one learned query -> the global condition (B, 1, d).

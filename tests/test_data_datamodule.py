@@ -324,21 +324,22 @@ class _RecordingModule(L.LightningModule):
         return torch.optim.SGD(self.parameters(), lr=0.01)
 
 
+def fit_recording(shard_dir, trainer_args: dict, **data_args) -> tuple[_RecordingModule, DemoDataModule]:
+    """Fit `_RecordingModule` on the shards with a quiet CPU Trainer; returns it and its data module."""
+    module = _RecordingModule()
+    datamodule = DemoDataModule(str(shard_dir), batch_size=8, num_workers=0, val_episodes=1, **data_args)
+    quiet = dict(
+        logger=False, enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False
+    )
+    trainer = L.Trainer(accelerator="cpu", num_sanity_val_steps=0, **quiet, **trainer_args)
+    trainer.fit(module, datamodule=datamodule)
+    return module, datamodule
+
+
 # Lightning warns that an IterableDataset's length may be wrong with several workers; ours is exact.
 @pytest.mark.filterwarnings("ignore:Your `IterableDataset` has `__len__` defined")
 def test_fit_takes_spec_from_the_policy_and_epochs_from_the_trainer(shard_dir):
-    module = _RecordingModule()
-    datamodule = DemoDataModule(str(shard_dir), batch_size=8, num_workers=0, val_episodes=1)
-    trainer = L.Trainer(
-        max_epochs=2,
-        accelerator="cpu",
-        logger=False,
-        enable_checkpointing=False,
-        enable_progress_bar=False,
-        enable_model_summary=False,
-        num_sanity_val_steps=0,
-    )
-    trainer.fit(module, datamodule=datamodule)
+    module, datamodule = fit_recording(shard_dir, dict(max_epochs=2))
     train, val = set(datamodule.train_set.episodes), set(datamodule.val_set.episodes)
     everything = {(e, t) for e in train for t in range(NUM_FRAMES)}
     for epoch in (0, 1):
@@ -372,20 +373,7 @@ def test_augmentation_after_the_transfer_gives_the_loaders_batches(shard_dir):
 
 @pytest.mark.filterwarnings("ignore:Your `IterableDataset` has `__len__` defined")
 def test_a_fit_augmenting_on_the_device_trains_on_cropped_images(shard_dir):
-    module = _RecordingModule()
-    datamodule = DemoDataModule(
-        str(shard_dir), batch_size=8, num_workers=0, val_episodes=1, augment_on="device"
-    )
-    trainer = L.Trainer(
-        max_steps=2,
-        accelerator="cpu",
-        logger=False,
-        enable_checkpointing=False,
-        enable_progress_bar=False,
-        enable_model_summary=False,
-        num_sanity_val_steps=0,
-    )
-    trainer.fit(module, datamodule=datamodule)
+    module, _ = fit_recording(shard_dir, dict(max_steps=2), augment_on="device")
     assert set(module.seen["train image sides"]) == {SPEC.image_size}
     assert AUGMENT_SEED not in module.seen["train keys"]
     with pytest.raises(ValueError, match="augment_on must be"):

@@ -62,11 +62,16 @@ def raw_episodes(shard_dir):
     return {entry["index"]: episode for entry, episode in iter_episodes(resolve_shards(shard_dir))}
 
 
-def make_datamodule(shards, rank=0, world_size=1, epoch=0, **kwargs):
+def make_datamodule(shards, rank=0, world_size=1, epoch=0, device="cpu", **kwargs):
     kwargs = {"batch_size": 4, "num_workers": 0, "val_episodes": 1, "spec": SPEC, **kwargs}
     datamodule = DemoDataModule(str(shards), **kwargs)
-    # Stands in for the Trainer attributes the data module reads (rank, world size, epoch).
-    datamodule.trainer = SimpleNamespace(global_rank=rank, world_size=world_size, current_epoch=epoch)
+    # Stands in for the Trainer attributes the data module reads (rank, world size, epoch, device).
+    datamodule.trainer = SimpleNamespace(
+        global_rank=rank,
+        world_size=world_size,
+        current_epoch=epoch,
+        strategy=SimpleNamespace(root_device=torch.device(device)),
+    )
     datamodule.setup("fit")
     return datamodule
 
@@ -369,6 +374,9 @@ def test_augmentation_after_the_transfer_gives_the_loaders_batches(shard_dir):
     )
     with pytest.raises(ValueError, match="one seed per sample: 1 seeds"):
         on_device.train_set.augmenter.augment_batch(pairs[0][0][IMAGES], [0])
+    # "auto" hands the augmentation to the device when the Trainer trains on a GPU (its root device).
+    assert not make_datamodule(shard_dir, device="cuda:0", augment_on="auto").train_set.augment_in_loader
+    assert make_datamodule(shard_dir, device="cuda:0", augment_on="loader").train_set.augment_in_loader
 
 
 @pytest.mark.filterwarnings("ignore:Your `IterableDataset` has `__len__` defined")

@@ -55,6 +55,9 @@ class FramesOnDemand:
     def __init__(self, jpegs: list[bytes], resize_size: int) -> None:
         self.jpegs, self.resize_size = jpegs, resize_size
 
+    def is_contiguous(self, memory_format: torch.memory_format = torch.contiguous_format) -> bool:
+        return memory_format == torch.contiguous_format  # what `take_frames` asks: use index_select
+
     def index_select(self, dim: int, rows: torch.Tensor) -> torch.Tensor:
         return preprocess_frames(np.stack([decode_jpeg(self.jpegs[int(r)]) for r in rows]), self.resize_size)
 

@@ -35,7 +35,7 @@ from cage.data.shards import ShardError, iter_episodes, resolve_shards, write_sh
 from cage.data.sources.synthetic import synthetic_episodes
 from cage.data.spec import DataSpec
 from cage.data.stream import EpochDataLoader
-from cage.data.windows import moving_frames, plan_rank, split_for_worker, window_indices
+from cage.data.windows import moving_frames, plan_rank, split_for_worker, take_frames, window_indices
 
 NUM_EPISODES, NUM_FRAMES = 6, 8
 SPEC = DataSpec(
@@ -242,6 +242,21 @@ def test_geometric_augmentation_shared_across_frames_of_one_camera():
         assert out["fixed"].shape == (2, 3, 24, 24) and torch.equal(out["fixed"][0], out["fixed"][1])
         assert torch.equal(out["in_hand"], center_crop(images["in_hand"], 24))
     assert any(not torch.equal(out["fixed"][0], center_crop(frame[0], 24)) for out in outs)
+
+
+def test_windows_copy_frames_in_their_own_memory_layout():
+    """The batches stay bit for bit what they were: the colour jitter's rounding depends on the layout."""
+    frames = torch.randint(
+        0, 256, (6, 40, 40, 3), dtype=torch.uint8, generator=torch.Generator().manual_seed(2)
+    )
+    resized = preprocess_frames(frames.numpy(), 28)  # channels-last memory, as the resize returns it
+    rows = torch.tensor([4, 1, 1])
+    for x in (resized, resized.contiguous()):
+        taken = take_frames(x, rows)
+        assert torch.equal(taken, x[rows]) and taken.stride() == x[rows].stride()
+    assert not resized.is_contiguous() and take_frames(resized, rows).is_contiguous(
+        memory_format=torch.channels_last
+    )
 
 
 def test_preprocess_accepts_numpy_and_tensors():

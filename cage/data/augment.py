@@ -60,8 +60,7 @@ def preprocess_chw(frames: torch.Tensor, resize_size: int) -> torch.Tensor:
     square = center_crop(frames, side)
     if side == resize_size:
         return square.contiguous()
-    # The resize returns channels-last memory; windows copy whole frames out of it, fast when contiguous.
-    return F.resize(square, [resize_size, resize_size], antialias=True).contiguous()
+    return F.resize(square, [resize_size, resize_size], antialias=True)
 
 
 def preprocess_frames(frames: np.ndarray | torch.Tensor, resize_size: int) -> torch.Tensor:

@@ -94,7 +94,7 @@ class DemoDataModule(L.LightningDataModule):
         augment_on: where training augmentation runs. "loader": in the DataLoader workers, per sample;
             "device": after the batch is moved to the training device (`on_after_batch_transfer`), per
             sample with the same seeds, so the batches are the same: the workers only decode, and the
-            colour jitter, which bounds a worker at ~35 samples/s on a CPU core at 224 px (`make bench`),
+            colour jitter, which bounds a worker at ~30 samples/s on a CPU core at 224 px (`make bench`),
             runs on the GPU; "auto": "device" when training on a GPU, "loader" otherwise.
         workspace_low: (x, y, z) lower corner of the normalization box in metres, in the frame the poses
             are served in (``spec.action_frame``: a camera's); None: the xyz range of proprio and actions

@@ -175,7 +175,7 @@ class DecodedEpisode:
         rows = torch.from_numpy(np.asarray(frames, dtype=np.int64))
         return replace(
             self,
-            images={c: x.index_select(0, rows) for c, x in self.images.items()},
+            images={c: take_frames(x, rows) for c, x in self.images.items()},
             proprio=self.proprio[rows],
             action=self.action[rows],
             depth={c: d[rows.numpy()] for c, d in self.depth.items()},
@@ -200,8 +200,7 @@ class DecodedEpisode:
         obs, act, is_pad = window_indices(self.num_frames, t, spec.obs_horizon, spec.action_horizon)
         obs_t, act_t = torch.from_numpy(obs), torch.from_numpy(act)
         sample: dict[str, Any] = {
-            # index_select copies whole frames; advanced indexing of uint8 runs ~15x slower per byte.
-            IMAGES: {camera: frames.index_select(0, obs_t) for camera, frames in self.images.items()},
+            IMAGES: {camera: take_frames(frames, obs_t) for camera, frames in self.images.items()},
             PROPRIO: self.proprio[obs_t],
             ACTION: self.action[act_t],
             ACTION_IS_PAD: torch.from_numpy(is_pad),
@@ -217,6 +216,18 @@ class DecodedEpisode:
         if self.extrinsics:  # only fixed cameras have a constant camera-to-base transform
             sample[EXTRINSICS] = self.extrinsics
         return sample
+
+
+def take_frames(frames: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+    """``frames[rows]`` of (N, 3, R, R) frames, in their own memory layout, as whole-frame copies.
+
+    Advanced indexing of uint8 frames copies ~15x slower than `index_select`, and on the channels-last
+    memory that the resize returns `index_select` is slow too; both the values and the layout (which the
+    colour jitter's float rounding depends on) are those of ``frames[rows]``.
+    """
+    if frames.is_contiguous(memory_format=torch.channels_last) and not frames.is_contiguous():
+        return frames.permute(0, 2, 3, 1).index_select(0, rows).permute(0, 3, 1, 2)
+    return frames.index_select(0, rows)
 
 
 def collate_windows(samples: Sequence[dict[str, Any]], codec: ActionCodec) -> dict[str, Any]:

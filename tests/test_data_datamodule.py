@@ -245,7 +245,7 @@ def test_geometric_augmentation_shared_across_frames_of_one_camera():
 
 
 def test_windows_copy_frames_in_their_own_memory_layout():
-    """The batches stay bit for bit what they were: the colour jitter's rounding depends on the layout."""
+    """The batches stay bit for bit what they were, layout included: training's arithmetic depends on it."""
     frames = torch.randint(
         0, 256, (6, 40, 40, 3), dtype=torch.uint8, generator=torch.Generator().manual_seed(2)
     )

@@ -222,8 +222,9 @@ def take_frames(frames: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
     """``frames[rows]`` of (N, 3, R, R) frames, in their own memory layout, as whole-frame copies.
 
     Advanced indexing of uint8 frames copies ~15x slower than `index_select`, and on the channels-last
-    memory that the resize returns `index_select` is slow too; both the values and the layout (which the
-    colour jitter's float rounding depends on) are those of ``frames[rows]``.
+    memory that the resize returns `index_select` is slow too. Values and layout are those of
+    ``frames[rows]``: a contiguous copy serves the same values, but the encoder's float arithmetic depends
+    on the layout (make demo's training losses parted at step ~500).
     """
     if frames.is_contiguous(memory_format=torch.channels_last) and not frames.is_contiguous():
         return frames.permute(0, 2, 3, 1).index_select(0, rows).permute(0, 3, 1, 2)

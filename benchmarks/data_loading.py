@@ -172,11 +172,11 @@ def main(argv: list[str] | None = None) -> None:
             / len(SPEC.cameras),
         }
         augmentation_ms = augmentation_ms_per_batch(datamodules["device"], args.device, args.batches)
-    loader, device = (rates[name] for name in list(rates)[:2])
+    in_loader, on_device = (rates[name] for name in list(rates)[:2])
     ratios = {
-        "DemoDataModule (device augmentation) / per-window": device / rates["per-window decode"],
-        "DemoDataModule (device augmentation) / raw decode": device / rates["raw JPEG decode"],
-        "DemoDataModule (loader augmentation) / per-window": loader / rates["per-window decode"],
+        "DemoDataModule (device augmentation) / per-window": on_device / rates["per-window decode"],
+        "DemoDataModule (device augmentation) / raw decode": on_device / rates["raw JPEG decode"],
+        "DemoDataModule (loader augmentation) / per-window": in_loader / rates["per-window decode"],
     }
     lines = [
         f"Data loading, samples/s in one process ({args.threads} torch thread), T_o 4, 2 cameras, "

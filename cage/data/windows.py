@@ -224,7 +224,7 @@ def take_frames(frames: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
     Advanced indexing of uint8 frames copies ~15x slower than `index_select`, and on the channels-last
     memory that the resize returns `index_select` is slow too. Values and layout are those of
     ``frames[rows]``: a contiguous copy serves the same values, but the encoder's float arithmetic depends
-    on the layout (make demo's training losses parted at step ~500).
+    on the layout (make demo's training losses parted by step 504).
     """
     if frames.is_contiguous(memory_format=torch.channels_last) and not frames.is_contiguous():
         return frames.permute(0, 2, 3, 1).index_select(0, rows).permute(0, 3, 1, 2)

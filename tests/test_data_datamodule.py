@@ -150,6 +150,35 @@ def test_each_episode_decoded_once_per_pass(shard_dir, monkeypatch):
         assert sum(frames for _, frames in decoded) == len(dataset.episodes) * NUM_FRAMES * len(SPEC.cameras)
 
 
+def _assert_same_batches(batches, expected):
+    assert len(batches) == len(expected)
+    for batch, reference in zip(batches, expected, strict=True):
+        assert batch.keys() == reference.keys()
+        for key, value in reference.items():
+            if isinstance(value, dict):
+                assert all(torch.equal(batch[key][c], x) for c, x in value.items()), key
+            else:
+                assert torch.equal(batch[key], value), key
+
+
+def test_cached_episodes_serve_the_same_batches_without_reading_again(shard_dir, tmp_path):
+    shutil.copytree(shard_dir, tmp_path / "set")
+    options = dict(val_episodes=1, filter_frames=True, geometric_augmentation=True, batch_size=3)
+    for rank, world_size in ((1, 2), (0, 1)):  # the last deletes the shards once read
+        streamed = make_datamodule(shard_dir, rank, world_size, **options)
+        cached = make_datamodule(tmp_path / "set", rank, world_size, cache_decoded=True, **options)
+        for epoch in range(3):
+            streamed.trainer.current_epoch = cached.trainer.current_epoch = epoch
+            expected = list(streamed.train_dataloader())
+            _assert_same_batches(list(cached.train_dataloader()), expected)
+            _assert_same_batches(list(cached.val_dataloader()), list(streamed.val_dataloader()))
+            if world_size == 1 and epoch == 0:  # every shard has been read: the files are not needed again
+                for shard in (tmp_path / "set").glob("*.tar"):
+                    shard.unlink()
+    with pytest.raises(ValueError, match="cache_decoded needs num_workers=0"):
+        DemoDataModule(str(shard_dir), num_workers=2, cache_decoded=True)
+
+
 def test_batches_follow_the_contract_and_decode_back_to_the_episode(shard_dir, raw_episodes):
     datamodule = make_datamodule(shard_dir, val_episodes=2)
     codec = datamodule.action_codec

@@ -107,6 +107,9 @@ class DemoDataModule(L.LightningDataModule):
             its reference along each axis over all episodes (`chunk_reach`), so that the training targets
             fill DDIM's clip range and none leaves it.
         shuffle_buffer: windows per worker in the streaming shuffle.
+        cache_decoded: keep the decoded episodes in memory after their first epoch, so that later epochs
+            only cut windows (the same batches): for a handful of episodes, where reading and decoding
+            them again would be most of a step. Needs ``num_workers=0`` (workers start afresh each epoch).
         seed: seed of the validation split, epoch permutations, shuffling and augmentation.
         spec: what to serve; None takes ``trainer.lightning_module.data_spec`` in `setup`.
     """
@@ -129,6 +132,7 @@ class DemoDataModule(L.LightningDataModule):
         width_max: float | None = None,
         reach: float | Sequence[float] | None = None,
         shuffle_buffer: int = 1000,
+        cache_decoded: bool = False,
         seed: int = 42,
         spec: DataSpec | None = None,
     ) -> None:
@@ -145,6 +149,11 @@ class DemoDataModule(L.LightningDataModule):
             )
         if augment_on not in ("auto", "loader", "device"):
             raise ValueError(f"augment_on must be 'auto', 'loader' or 'device', got {augment_on!r}")
+        if cache_decoded and num_workers:
+            raise ValueError(
+                f"cache_decoded needs num_workers=0 (got {num_workers}): DataLoader workers start afresh "
+                "each epoch and would drop what they cached"
+            )
         if (workspace_low is None) != (workspace_high is None):
             raise ValueError(
                 f"give both workspace_low and workspace_high or neither: {workspace_low=} {workspace_high=}"
@@ -158,7 +167,8 @@ class DemoDataModule(L.LightningDataModule):
         self.augment_on = augment_on
         self.workspace_low, self.workspace_high, self.width_max = workspace_low, workspace_high, width_max
         self.reach = reach
-        self.shuffle_buffer, self.seed, self.spec = shuffle_buffer, seed, spec
+        self.shuffle_buffer, self.cache_decoded = shuffle_buffer, cache_decoded
+        self.seed, self.spec = seed, spec
         # Built in `setup`.
         self.manifest: dict[str, Any] | None = None
         self.action_codec: ActionCodec | None = None
@@ -197,6 +207,7 @@ class DemoDataModule(L.LightningDataModule):
             rank=rank,
             world_size=world_size,
             frames=frames,
+            cache_decoded=self.cache_decoded,
         )
         augmenter = Augmenter(
             spec.image_size,

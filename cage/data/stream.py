@@ -63,6 +63,10 @@ class WindowStream(IterableDataset):
         seed: base seed of episode permutations, shuffles and augmentation.
         frames: episode -> the recorded frames it is made of (those a frame filter keeps, increasing):
             windows are anchored at them and run over them; None keeps every frame.
+        cache_decoded: keep each shard's decoded episodes after its first read, so that later epochs of
+            this process cut windows without reading or decoding again (the same batches; memory grows
+            to every decoded frame the process serves). A DataLoader worker starts from an empty cache
+            each epoch, so only in-process loading (``num_workers=0``) gains.
     """
 
     def __init__(
@@ -81,6 +85,7 @@ class WindowStream(IterableDataset):
         augment_in_loader: bool = True,
         seed: int = 42,
         frames: Mapping[int, np.ndarray] | None = None,
+        cache_decoded: bool = False,
     ) -> None:
         super().__init__()
         entries = {e["index"]: e for e in shard_set.episodes}
@@ -100,6 +105,8 @@ class WindowStream(IterableDataset):
         self.epoch = 0
         self._entries = entries
         self._paths = {path.name: path for path in shard_set.shards}
+        # shard name -> its episodes that this stream serves, decoded, in the shard's file order.
+        self._cache: dict[str, list[DecodedEpisode]] | None = {} if cache_decoded else None
 
     def set_epoch(self, epoch: int) -> None:
         """Select the epoch whose permutation, shuffle and augmentation the next iteration uses."""
@@ -145,18 +152,31 @@ class WindowStream(IterableDataset):
             frames.setdefault(episode, []).append(t)
         # Read the shards in the order their episodes come up in the plan; records within one shard come
         # in file order (tars stream sequentially), which the shuffle buffer then mixes.
-        shards = dict.fromkeys(self._entries[e]["shard"] for e in frames)
+        shards = list(dict.fromkeys(self._entries[e]["shard"] for e in frames))
+        if self._cache is None:
+            episodes = self._decode(shards, list(frames))
+        else:
+            # A shard is read whole the first time, so that its cached file order is the one a read of
+            # any subset of it would yield: the batches do not depend on the cache.
+            for shard in shards:
+                if shard not in self._cache:
+                    served = [e for e in self.episodes if self._entries[e]["shard"] == shard]
+                    self._cache[shard] = list(self._decode([shard], served))
+            episodes = (decoded for shard in shards for decoded in self._cache[shard])
+        for decoded in episodes:
+            for t in frames.get(decoded.index, ()):
+                yield decoded, t
+
+    def _decode(self, shards: Sequence[str], episodes: Sequence[int]) -> Iterator[DecodedEpisode]:
+        """The given episodes, decoded (and frame-filtered), from the given shards in their file order."""
         subset = ShardSet(
             self.shard_set.manifest_path, self.shard_set.manifest, tuple(self._paths[s] for s in shards)
         )
-        keys = [self._entries[e]["key"] for e in frames]
+        keys = [self._entries[e]["key"] for e in episodes]
         depth_scale = float(self.shard_set.manifest["depth_scale"])
         for entry, episode in iter_episodes(subset, keys, self.spec.cameras, self.spec.depth_cameras):
             decoded = DecodedEpisode.from_episode(entry["index"], episode, self.spec, depth_scale)
-            if self.frames is not None:
-                decoded = decoded.select(self.frames[decoded.index])
-            for t in frames[decoded.index]:
-                yield decoded, t
+            yield decoded if self.frames is None else decoded.select(self.frames[decoded.index])
 
     def _sample(self, episode: DecodedEpisode, t: int) -> dict[str, Any]:
         sample = episode.window(t, self.spec)

@@ -1,11 +1,13 @@
 """The training path learns: a tiny policy fits a handful of synthetic demonstrations.
 
 Each policy is trained as ``cage fit`` trains it (shards -> `DemoDataModule` -> Lightning `Trainer`, with
-`DiffusionEMA`), then asked for action chunks through `predict_action` with the recorded raw frames and
-poses, as a robot would ask. Its sampled chunks must land several times closer to the demonstrated ones
-than a chunk that stays where the gripper is. A normalization that decodes with other bounds than it
-encoded with, actions cut from the wrong frames (one frame early already), or a loss that does not train
-brings the policy below that bar.
+`DiffusionEMA`; the data module keeps the decoded episodes after the first epoch, `cache_decoded`, which
+serves the same batches), then asked for action chunks through `predict_action` with the recorded raw
+frames and poses, as a robot would ask. Its sampled chunks must land several times closer to the
+demonstrated ones than a chunk that stays where the gripper is. A normalization that decodes with other
+bounds than it encoded with, actions cut from the wrong frames (one frame early already), actions served
+in another frame than the camera's a point-cloud policy predicts in, or a loss that does not train brings
+the policy below that bar.
 
 The demonstrated chunks come from `replay_episode`, which cuts them from the recorded episodes directly,
 not through the data module's windowing, so that a bug there cannot hide behind the same bug in the
@@ -23,16 +25,18 @@ import pytest
 
 from cage.callbacks import DiffusionEMA
 from cage.data.datamodule import DemoDataModule
+from cage.data.episode import Episode
 from cage.data.shards import iter_episodes, resolve_shards, write_shards
-from cage.data.sources.synthetic import synthetic_episodes
+from cage.data.sources.synthetic import TARGET_HEIGHT, synthetic_episodes
 from cage.evaluation.replay import replay_episode
-from cage.policies import CAGE, DP, DiffusionPolicy
+from cage.policies import CAGE, DP, DiffusionPolicy, RISELite
 
 EPISODES, FRAMES, IMAGE_SIZE, COPIES = 2, 12, 16, 2
 ACTION_HORIZON = 8
 # How many times closer to the demonstrated chunks than the stay-where-you-are chunk (mean xyz error), per
-# policy: CAGE measured 3.8; DP 5.5, and 3.2 with actions cut one frame early (checked by hand).
-HOLD_RATIO = {"cage": 3.0, "dp": 4.0}
+# policy: CAGE measured 3.8; DP 5.5, and 3.2 with actions cut one frame early (checked by hand); RISE-lite
+# 4.7, 3.1 with actions cut one frame early and 0.3 with actions left in the robot frame (by hand).
+HOLD_RATIO = {"cage": 3.0, "dp": 4.0, "rise_lite": 4.0}
 
 COMMON = dict(
     action_horizon=ACTION_HORIZON,
@@ -42,10 +46,35 @@ COMMON = dict(
     lr=3e-3,
 )
 TINY_UNET = dict(unet_down_dims=(32, 64), unet_step_embed_dim=32)
+
+
+def demonstrations(image_size: int) -> list[Episode]:
+    """The demonstrations every policy fits, with frames of the given side."""
+    return list(synthetic_episodes(EPISODES, frames_per_episode=FRAMES, image_size=image_size, seed=7))
+
+
+def workspace_box(episodes: list[Episode], camera: str = "fixed", margin: float = 0.04) -> dict:
+    """RISE's workspace crop for these demonstrations: the box of their TCP positions and targets in the
+    camera's frame, widened by ``margin`` metres. It keeps the gripper, the targets and the table under them
+    (about 90 of a frame's 1,024 points); a crop to the whole table left 140 tokens for the readout, which
+    then barely told the frames apart (condition spread 1e-4) and sampled like an unconditional model."""
+    points = []
+    for episode in episodes:
+        to_camera = np.linalg.inv(episode.extrinsics[camera])
+        target = [*episode.metadata["target_xy"], TARGET_HEIGHT]
+        xyz = np.concatenate([episode.proprio[:, :3], [target]])
+        points.append(xyz @ to_camera[:3, :3].T + to_camera[:3, 3])
+    points = np.concatenate(points)
+    return {
+        "workspace_low": (points.min(0) - margin).tolist(),
+        "workspace_high": (points.max(0) + margin).tolist(),
+    }
+
+
 # name -> (a tiny policy, training steps, side of the recorded frames). DP reads no proprioception: at 16 px
 # (a 3 x 3 keypoint map) it came only 1.2 times closer than holding still after 800 steps, at 32 px 2.5
-# times after 800 and 5.5 after 1,200. RISE-lite is not here until a setup that fits it in this budget is
-# found.
+# times after 800 and 5.5 after 1,200. RISE-lite reads only the fixed camera's cloud, where the gripper is 2-5
+# points at 32 px.
 POLICIES: dict[str, tuple[Callable[[], DiffusionPolicy], int, int]] = {
     # make demo's CAGE at a tiny size: keypoint CNN, causal perceiver, Attn-UNet.
     "cage": (
@@ -80,6 +109,28 @@ POLICIES: dict[str, tuple[Callable[[], DiffusionPolicy], int, int]] = {
         1200,
         2 * IMAGE_SIZE,
     ),
+    # RISE-lite at a tiny size: its cloud cropped to the demonstrations' workspace, 16 cm tokens (RISE's),
+    # the post-norm readout transformer, FiLM UNet; no proprioception, absolute actions in the camera frame.
+    "rise_lite": (
+        lambda: RISELite(
+            **COMMON,
+            **TINY_UNET,
+            image_size=2 * IMAGE_SIZE,
+            resize_size=2 * IMAGE_SIZE,
+            **workspace_box(demonstrations(2 * IMAGE_SIZE)),
+            voxel_size=0.02,
+            point_strides=(2, 2, 2),
+            point_channels=(16, 32, 32),
+            max_tokens=128,
+            token_dim=32,
+            transformer_heads=2,
+            encoder_layers=1,
+            ff_dim=64,
+            dropout=0.0,
+        ),
+        1500,
+        2 * IMAGE_SIZE,
+    ),
 }
 
 
@@ -90,9 +141,8 @@ def demos(tmp_path_factory: pytest.TempPathFactory) -> Callable[[int], Path]:
 
     def shards(image_size: int) -> Path:
         if image_size not in written:
-            episodes = synthetic_episodes(EPISODES, frames_per_episode=FRAMES, image_size=image_size, seed=7)
             written[image_size] = tmp_path_factory.mktemp("learning") / f"shards-{image_size}"
-            write_shards(list(episodes) * COPIES, written[image_size], progress=False)
+            write_shards(demonstrations(image_size) * COPIES, written[image_size], progress=False)
         return written[image_size]
 
     return shards
@@ -101,7 +151,12 @@ def demos(tmp_path_factory: pytest.TempPathFactory) -> Callable[[int], Path]:
 def fit(policy: DiffusionPolicy, shards: Path, steps: int) -> DiffusionPolicy:
     """Train as `cage fit` does (EMA included), without logging or checkpoints."""
     datamodule = DemoDataModule(
-        str(shards), batch_size=EPISODES * FRAMES * COPIES, num_workers=0, val_episodes=0, color_jitter=False
+        str(shards),
+        batch_size=EPISODES * FRAMES * COPIES,
+        num_workers=0,
+        val_episodes=0,
+        color_jitter=False,
+        cache_decoded=True,
     )
     trainer = L.Trainer(
         accelerator="cpu",

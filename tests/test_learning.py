@@ -35,7 +35,7 @@ EPISODES, FRAMES, IMAGE_SIZE, COPIES = 2, 12, 16, 2
 ACTION_HORIZON = 8
 # How many times closer to the demonstrated chunks than the stay-where-you-are chunk (mean xyz error), per
 # policy: CAGE measured 3.8; DP 5.5, and 3.2 with actions cut one frame early (checked by hand); RISE-lite
-# 4.7, 3.1 with actions cut one frame early and 0.3 with actions left in the robot frame (by hand).
+# 5.3, 3.0-3.6 with actions cut one frame early and 0.3 with actions left in the robot frame (by hand).
 HOLD_RATIO = {"cage": 3.0, "dp": 4.0, "rise_lite": 4.0}
 
 COMMON = dict(
@@ -74,7 +74,7 @@ def workspace_box(episodes: list[Episode], camera: str = "fixed", margin: float 
 # name -> (a tiny policy, training steps, side of the recorded frames). DP reads no proprioception: at 16 px
 # (a 3 x 3 keypoint map) it came only 1.2 times closer than holding still after 800 steps, at 32 px 2.5
 # times after 800 and 5.5 after 1,200. RISE-lite reads only the fixed camera's cloud, where the gripper is 2-5
-# points at 32 px.
+# points at 32 px; with RISE's UNet kernel of 5 it came 2.3 times closer after 1,200 steps, 4.7 after 1,500.
 POLICIES: dict[str, tuple[Callable[[], DiffusionPolicy], int, int]] = {
     # make demo's CAGE at a tiny size: keypoint CNN, causal perceiver, Attn-UNet.
     "cage": (
@@ -127,8 +127,9 @@ POLICIES: dict[str, tuple[Callable[[], DiffusionPolicy], int, int]] = {
             encoder_layers=1,
             ff_dim=64,
             dropout=0.0,
+            unet_kernel_size=3,
         ),
-        1500,
+        1200,
         2 * IMAGE_SIZE,
     ),
 }

@@ -56,8 +56,9 @@ def demonstrations(image_size: int) -> list[Episode]:
 def workspace_box(episodes: list[Episode], camera: str = "fixed", margin: float = 0.04) -> dict:
     """RISE's workspace crop for these demonstrations: the box of their TCP positions and targets in the
     camera's frame, widened by ``margin`` metres. It keeps the gripper, the targets and the table under them
-    (about 90 of a frame's 1,024 points); a crop to the whole table left 140 tokens for the readout, which
-    then barely told the frames apart (condition spread 1e-4) and sampled like an unconditional model."""
+    (about 90 of a frame's 1,024 points). Cropped to the whole table (about 140 tokens of 8 cm), the readout
+    barely told the frames apart: a shuffled condition gave nearly the loss of the true one, and the tiny
+    RISE-lite came 1.3 times closer than holding still after 1,200 steps."""
     points = []
     for episode in episodes:
         to_camera = np.linalg.inv(episode.extrinsics[camera])

@@ -155,28 +155,26 @@ def main(argv: list[str] | None = None) -> None:
         for datamodule in datamodules.values():
             datamodule.setup("fit")
         stream = datamodules["loader"].train_set
-        per_window = PerWindowStream(
+        per_window_stream = PerWindowStream(
             stream.shard_set, stream.episodes, SPEC, stream.codec, args.batch_size,
             shuffle=True, augmenter=stream.augmenter, seed=stream.seed,
         )  # fmt: skip
-        torch_loader = torch.utils.data.DataLoader(per_window, batch_size=None, num_workers=0)
-        rates = {
-            "DemoDataModule, augmenting in the loader": samples_per_second(
-                datamodules["loader"].train_dataloader()
-            ),
-            "DemoDataModule, augmenting on the device (the loader's part)": samples_per_second(
-                datamodules["device"].train_dataloader()
-            ),
-            "per-window decode": samples_per_second(torch_loader),
-            "raw JPEG decode": raw_decode(shards, args.episodes * args.frames * len(SPEC.cameras))
-            / len(SPEC.cameras),
-        }
+        torch_loader = torch.utils.data.DataLoader(per_window_stream, batch_size=None, num_workers=0)
+        in_loader = samples_per_second(datamodules["loader"].train_dataloader())
+        on_device = samples_per_second(datamodules["device"].train_dataloader())
+        per_window = samples_per_second(torch_loader)
+        raw = raw_decode(shards, args.episodes * args.frames * len(SPEC.cameras)) / len(SPEC.cameras)
         augmentation_ms = augmentation_ms_per_batch(datamodules["device"], args.device, args.batches)
-    in_loader, on_device = (rates[name] for name in list(rates)[:2])
+    rates = {
+        "DemoDataModule, augmenting in the loader": in_loader,
+        "DemoDataModule, augmenting on the device (the loader's part)": on_device,
+        "per-window decode": per_window,
+        "raw JPEG decode": raw,
+    }
     ratios = {
-        "DemoDataModule (device augmentation) / per-window": on_device / rates["per-window decode"],
-        "DemoDataModule (device augmentation) / raw decode": on_device / rates["raw JPEG decode"],
-        "DemoDataModule (loader augmentation) / per-window": in_loader / rates["per-window decode"],
+        "DemoDataModule (device augmentation) / per-window": on_device / per_window,
+        "DemoDataModule (device augmentation) / raw decode": on_device / raw,
+        "DemoDataModule (loader augmentation) / per-window": in_loader / per_window,
     }
     lines = [
         f"Data loading, samples/s in one process ({args.threads} torch thread), T_o 4, 2 cameras, "

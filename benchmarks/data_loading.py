@@ -10,8 +10,8 @@ process (samples/s per DataLoader worker), at the paper's window: T_o 4, T_a 20,
   loader only decodes; the augmentation's own cost per batch on ``--device`` is reported beside it;
 - per-window: the same stream, augmentation and collation, but every window decodes and resizes its own
   T_o frames per camera (each frame then T_o times per pass, as a map-style dataset of windows does);
-- raw decode: only JPEG decoding of every frame, as samples/s of one new frame per camera and window (a
-  pass has about one window per frame).
+- raw decode: only JPEG decoding of every frame, with the loader's decoder (`cage.data.shards.decode_jpeg`),
+  as samples/s of one new frame per camera and window (a pass has about one window per frame).
 
     python benchmarks/data_loading.py [--episodes 12] [--frames 60] [--image_size 320]
         [--device cuda]
@@ -30,11 +30,10 @@ from typing import Any
 
 import numpy as np
 import torch
-from PIL import Image
 
 from cage.data.augment import preprocess_frames
 from cage.data.datamodule import DemoDataModule
-from cage.data.shards import iter_records
+from cage.data.shards import decode_jpeg, iter_records
 from cage.data.sources.synthetic import write_synthetic
 from cage.data.spec import DataSpec
 from cage.data.stream import WindowStream
@@ -45,15 +44,14 @@ SPEC = DataSpec(
 )
 
 
-def decode_jpeg(data: bytes) -> np.ndarray:
-    return np.asarray(Image.open(io.BytesIO(data)).convert("RGB"))
-
-
 class FramesOnDemand:
     """A camera's frames that decode and resize the rows asked for, each time they are asked for."""
 
     def __init__(self, jpegs: list[bytes], resize_size: int) -> None:
         self.jpegs, self.resize_size = jpegs, resize_size
+
+    def __getitem__(self, rows: slice) -> torch.Tensor:  # `take_frames`'s consecutive rows
+        return self.index_select(0, torch.arange(len(self.jpegs))[rows])
 
     def is_contiguous(self, memory_format: torch.memory_format = torch.contiguous_format) -> bool:
         return memory_format == torch.contiguous_format  # what `take_frames` asks: use index_select

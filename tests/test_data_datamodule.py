@@ -279,12 +279,17 @@ def test_windows_copy_frames_in_their_own_memory_layout():
         0, 256, (6, 40, 40, 3), dtype=torch.uint8, generator=torch.Generator().manual_seed(2)
     )
     resized = preprocess_frames(frames.numpy(), 28)  # channels-last memory, as the resize returns it
-    rows = torch.tensor([4, 1, 1])
-    for x in (resized, resized.contiguous()):
-        taken = take_frames(x, rows)
-        assert torch.equal(taken, x[rows]) and taken.stride() == x[rows].stride()
-    assert not resized.is_contiguous() and take_frames(resized, rows).is_contiguous(
-        memory_format=torch.channels_last
+    for rows in (torch.tensor([4, 1, 1]), torch.tensor([0, 0, 1]), torch.tensor([2, 3, 4])):
+        for x in (resized, resized.contiguous()):
+            taken = take_frames(x, rows)
+            assert torch.equal(taken, x[rows]) and taken.stride() == x[rows].stride()
+        assert not resized.is_contiguous() and take_frames(resized, rows).is_contiguous(
+            memory_format=torch.channels_last
+        )
+    # Consecutive rows (a window past the episode's start) are served without a copy; others are copied.
+    assert take_frames(resized, torch.tensor([2, 3, 4])).data_ptr() == resized[2].data_ptr()
+    assert take_frames(resized, torch.tensor([0, 0, 1])).untyped_storage().data_ptr() != (
+        resized.untyped_storage().data_ptr()
     )
 
 

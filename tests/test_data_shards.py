@@ -8,9 +8,11 @@ import tarfile
 
 import numpy as np
 import pytest
+from PIL import Image
 
 from cage.data.shards import (
     ShardError,
+    decode_jpeg,
     iter_episodes,
     load_manifest,
     resolve_shards,
@@ -147,10 +149,41 @@ def test_truncated_shard_is_named(copy_of_set):
     shard = copy_of_set / "shard-000000.tar"
     shard.write_bytes(shard.read_bytes()[: shard.stat().st_size // 2])
     shard_set = resolve_shards(copy_of_set)
-    with pytest.raises(ShardError, match=r"shard-000000\.tar: corrupt or truncated"):
+    # Cut inside a member: a corrupt tar; cut at a member's boundary: the episodes it loses.
+    with pytest.raises(ShardError, match=r"shard-000000\.tar: .*truncated"):
         verify_shards(shard_set, ["fixed"])
     with pytest.raises(ShardError, match=r"shard-000000\.tar"):
         list(iter_episodes(shard_set))
+
+
+def test_damaged_jpeg_in_a_shard_is_named(copy_of_set):
+    rewrite_member(
+        copy_of_set / "shard-000001.tar", "ep000002.rgb.in_hand.000004.jpg", lambda data: data[:100]
+    )
+    with pytest.raises(
+        ShardError, match=r"shard-000001\.tar \[ep000002\]: cannot decode 'rgb\.in_hand\.000004\.jpg' \(.+\)"
+    ):
+        list(iter_episodes(resolve_shards(copy_of_set)))
+
+
+@pytest.mark.parametrize("mode,subsampling", [("RGB", 0), ("RGB", 2), ("L", 0)])
+def test_decode_jpeg_gives_the_pixels_pil_gives(mode, subsampling):
+    """Training, recorded-episode evaluation and any image viewer see the same pixels of a frame."""
+    pixels = np.random.default_rng(3).integers(0, 256, (24, 40, 3 if mode == "RGB" else 1), dtype=np.uint8)
+    buffer = io.BytesIO()
+    Image.fromarray(pixels.squeeze(-1) if mode == "L" else pixels).save(
+        buffer, "JPEG", quality=90, subsampling=subsampling
+    )
+    decoded = decode_jpeg(buffer.getvalue())
+    assert decoded.shape == (24, 40, 3) and decoded.dtype == np.uint8
+    np.testing.assert_array_equal(decoded, np.asarray(Image.open(buffer).convert("RGB")))
+
+
+def test_shards_have_no_per_member_pax_headers(shard_dir):
+    """A float mtime would give every member a PAX header, doubling the tar parsing of each read."""
+    with tarfile.open(shard_dir / "shard-000000.tar") as tar:
+        members = tar.getmembers()
+    assert members and all(not m.pax_headers and isinstance(m.mtime, int) for m in members)
 
 
 def test_shard_missing_a_camera_is_named(episodes, copy_of_set, tmp_path):

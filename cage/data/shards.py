@@ -25,11 +25,13 @@ import os
 import shutil
 import tarfile
 import tempfile
+import time
 from collections.abc import Collection, Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import simplejpeg
 from PIL import Image
 from webdataset import tariterators
 from webdataset.writer import TarWriter
@@ -158,7 +160,9 @@ def _write_staged(episodes, staging: Path, per_shard: int, fps: float, quality: 
             if index % per_shard == 0:
                 if writer is not None:
                     writer.close()
-                writer = TarWriter(str(staging / shard), encoder=False)
+                # Whole seconds: a float mtime (webdataset's default) makes tarfile add a PAX header to every
+                # member, which doubles the tar parsing of each read.
+                writer = TarWriter(str(staging / shard), encoder=False, mtime=int(time.time()))
             writer.write({"__key__": key, **_encode_episode(episode, quality)})
             entries.append({"index": index, "key": key, "shard": shard, "num_frames": episode.num_frames})
             stats["action"].update(episode.action)
@@ -238,10 +242,27 @@ def _encode_episode(episode: Episode, quality: int) -> dict[str, bytes]:
     return files
 
 
+def decode_jpeg(data: bytes, out: np.ndarray | None = None) -> np.ndarray:
+    """A JPEG file's bytes -> uint8 (H, W, 3) RGB, decoded into ``out`` when it is given.
+
+    libjpeg-turbo through simplejpeg, at its defaults (the integer IDCT, fancy upsampling): the pixels
+    PIL's decoder gives (every frame of make demo's shards compared), without PIL's copy out of its image.
+
+    Raises:
+        ValueError: the data is not a whole JPEG, or ``out`` does not fit it.
+    """
+    return simplejpeg.decode_jpeg(data, colorspace="RGB", buffer=out)
+
+
+def jpeg_size(data: bytes) -> tuple[int, int]:
+    """(height, width) of a JPEG file's image, from its header alone."""
+    height, width, *_ = simplejpeg.decode_jpeg_header(data)
+    return height, width
+
+
 def jpeg_round_trip(frame: np.ndarray, quality: int) -> np.ndarray:
     """An RGB frame (H, W, 3) uint8 as a training sample holds it: JPEG-encoded at ``quality``, decoded."""
-    encoded = _image_bytes(Image.fromarray(frame), "JPEG", quality=quality)
-    return np.asarray(Image.open(io.BytesIO(encoded)).convert("RGB"))
+    return decode_jpeg(_image_bytes(Image.fromarray(frame), "JPEG", quality=quality))
 
 
 def _image_bytes(image: Image.Image, fmt: str, **options: Any) -> bytes:
@@ -335,28 +356,45 @@ def decode_record(
             f"{where}: {len(timestamps)} frames, {shard_set.manifest_path} says {entry['num_frames']}"
         )
 
-    def images(kind: str, camera: str, size: list[int], ext: str) -> np.ndarray:
-        frames = []
-        for t in range(len(timestamps)):
-            name = f"{kind}.{camera}.{t:06d}.{ext}"
-            if name not in record:
-                raise ShardError(f"{where}: missing '{name}' (camera {camera!r} {kind} frame {t})")
+    def frame(kind: str, camera: str, t: int, ext: str) -> bytes:
+        name = f"{kind}.{camera}.{t:06d}.{ext}"
+        if name not in record:
+            raise ShardError(f"{where}: missing '{name}' (camera {camera!r} {kind} frame {t})")
+        return record[name]
+
+    def check_size(kind: str, camera: str, t: int, ext: str, shape: tuple[int, ...], size: list[int]) -> None:
+        if list(shape[:2]) != list(size):
+            raise ShardError(
+                f"{where}: '{kind}.{camera}.{t:06d}.{ext}' is {shape[0]}x{shape[1]} (HxW) but "
+                f"{shard_set.manifest_path} says {size[0]}x{size[1]} for camera {camera!r}"
+            )
+
+    def rgb(camera: str) -> np.ndarray:
+        size = [layout[camera]["height"], layout[camera]["width"]]
+        frames = np.empty((len(timestamps), *size, 3), np.uint8)  # each frame decoded in place
+        for t in range(len(frames)):
+            data = frame("rgb", camera, t, "jpg")
             try:
-                image = Image.open(io.BytesIO(record[name]))
-                array = np.asarray(image.convert("RGB") if kind == "rgb" else image)
+                check_size("rgb", camera, t, "jpg", jpeg_size(data), size)
+                decode_jpeg(data, out=frames[t])
+            except ValueError as exc:
+                raise ShardError(f"{where}: cannot decode 'rgb.{camera}.{t:06d}.jpg' ({exc})") from exc
+        return frames
+
+    def depth(camera: str) -> np.ndarray:
+        size, frames = layout[camera]["depth_size"], []
+        for t in range(len(timestamps)):
+            try:
+                array = np.asarray(Image.open(io.BytesIO(frame("depth", camera, t, "png"))))
             except OSError as exc:
-                raise ShardError(f"{where}: cannot decode '{name}' ({exc})") from exc
-            if list(array.shape[:2]) != list(size):
-                raise ShardError(
-                    f"{where}: '{name}' is {array.shape[0]}x{array.shape[1]} (HxW) but "
-                    f"{shard_set.manifest_path} says {size[0]}x{size[1]} for camera {camera!r}"
-                )
+                raise ShardError(f"{where}: cannot decode 'depth.{camera}.{t:06d}.png' ({exc})") from exc
+            check_size("depth", camera, t, "png", array.shape, size)
             frames.append(array)
         return np.stack(frames)
 
     episode = Episode(
-        frames={c: images("rgb", c, [layout[c]["height"], layout[c]["width"]], "jpg") for c in cameras},
-        depth={c: images("depth", c, layout[c]["depth_size"], "png") for c in depth_cameras},
+        frames={c: rgb(c) for c in cameras},
+        depth={c: depth(c) for c in depth_cameras},
         proprio=proprio,
         action=action,
         timestamps=timestamps,

@@ -219,13 +219,19 @@ class DecodedEpisode:
 
 
 def take_frames(frames: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
-    """``frames[rows]`` of (N, 3, R, R) frames, in their own memory layout, as whole-frame copies.
+    """``frames[rows]`` of (N, 3, R, R) frames, in their own memory layout: a view of consecutive rows, else
+    whole-frame copies.
 
-    Advanced indexing of uint8 frames copies ~15x slower than `index_select`, and on the channels-last
-    memory that the resize returns `index_select` is slow too. Values and layout are those of
-    ``frames[rows]``: a contiguous copy serves the same values, but the encoder's float arithmetic depends
-    on the layout (make demo's training losses parted by step 504).
+    A window's frames are consecutive but where the first frame repeats: those are a slice, which the
+    collation then copies once into the batch (callers never write into what this returns). Advanced
+    indexing of uint8 frames copies ~15x slower than `index_select`, and on the channels-last memory that
+    the resize returns `index_select` is slow too. Values and layout are those of ``frames[rows]``: a
+    contiguous copy serves the same values, but the encoder's float arithmetic depends on the layout (make
+    demo's training losses parted by step 504).
     """
+    first = int(rows[0]) if len(rows) else 0
+    if len(rows) and torch.equal(rows, torch.arange(first, first + len(rows))):
+        return frames[first : first + len(rows)]
     if frames.is_contiguous(memory_format=torch.channels_last) and not frames.is_contiguous():
         return frames.permute(0, 2, 3, 1).index_select(0, rows).permute(0, 3, 1, 2)
     return frames.index_select(0, rows)

@@ -10,7 +10,8 @@ timed after the first call (from the second call on, min(N, T_o) frames per came
   merged is the faster of the two);
 - "ours": `prepare_for_inference` as `cage evaluate` and `cage deploy` run it: the frame-token cache (only
   the min(N, T_o) new frames per camera are encoded, all in one call per camera), keys and values once per
-  prediction; "ours, one base": LoRA unmerged, every camera's new frames in one call on one shared base.
+  prediction; "ours, one base": LoRA unmerged, every camera's new frames in one call on one shared base;
+  "ours, compiled denoiser" (``--compile_denoiser``): also `compile_denoiser` (CUDA graphs on a GPU).
 
 The policies are built at their paper configurations with random weights (timing does not depend on
 them). Each round times every setting once, in turn, so that a load change on a shared machine affects all
@@ -184,7 +185,7 @@ def timed(fn: Callable[[], object], device: torch.device) -> float:
 
 def settings(policies: dict[str, DiffusionPolicy]) -> dict[str, tuple[DiffusionPolicy, bool]]:
     """Row name -> (policy, run the official way)."""
-    return {
+    rows = {
         "CAGE, official way": (policies["CAGE"], True),
         "CAGE, ours": (policies["CAGE"], False),
         "CAGE, ours, one base": (policies["CAGE, one base"], False),
@@ -192,6 +193,10 @@ def settings(policies: dict[str, DiffusionPolicy]) -> dict[str, tuple[DiffusionP
         "DP, ours": (policies["DP"], False),
         "RISE-lite": (policies["RISE-lite"], False),
     }
+    for name in ("CAGE", "DP"):
+        if f"{name}, compiled denoiser" in policies:
+            rows[f"{name}, ours, compiled denoiser"] = (policies[f"{name}, compiled denoiser"], False)
+    return rows
 
 
 def measure(
@@ -207,9 +212,10 @@ def measure(
             streams = {name: observations(policy, interval, seed=0) for name, (policy, _) in rows.items()}
             for policy, _ in rows.values():
                 policy.reset()
-            # The first call warms up (allocations, kernel selection); from the second on, each call sees
+            # The first call warms up (allocations, kernel selection; a compiled denoiser compiles, and
+            # CUDA graphs are recorded at its second and third calls); from then on each call sees
             # min(N, T_o) new frames per camera, as in a rollout.
-            warm = 1
+            warm = 3 if any("compiled" in name for name in rows) else 1
             for round_ in range(warm + repeats):
                 for name, (policy, official) in rows.items():
                     obs = next(streams[name])
@@ -248,6 +254,11 @@ def report(samples: dict[str, dict[str, list[float]]], meta: dict) -> tuple[str,
             k: medians["CAGE, official way"][k] / medians["DP, official way"][k] for k in keys
         },
     }
+    for name in ("CAGE", "DP"):
+        if f"{name}, ours, compiled denoiser" in medians:
+            ratios[f"{name} ours, compiled denoiser / ours"] = {
+                k: medians[f"{name}, ours, compiled denoiser"][k] / medians[f"{name}, ours"][k] for k in keys
+            }
     rows += ["", "| ratio | " + " | ".join(keys) + " |", "|---|" + "---:|" * len(keys)]
     for name, by_key in ratios.items():
         rows.append(f"| {name} | " + " | ".join(f"{by_key[k]:.2f}" for k in keys) + " |")
@@ -271,6 +282,11 @@ def main(argv: list[str] | None = None) -> None:
         help="default: fp32 and bf16 on a GPU; fp32 alone on a CPU (without AVX-512 BF16 / AMX, bf16 is "
         "emulated there and times nothing a deployment would use)",
     )  # fmt: skip
+    parser.add_argument(
+        "--compile_denoiser", action="store_true",
+        help="also time CAGE and DP with `compile_denoiser` (CUDA graphs on a GPU; on a CPU a full-size "
+        "compile takes minutes and gains nothing measurable)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     device = torch.device(args.device)
     precisions = args.precision or (["fp32", "bf16"] if device.type == "cuda" or args.smoke else ["fp32"])
@@ -280,6 +296,10 @@ def main(argv: list[str] | None = None) -> None:
     load_before = os.getloadavg()
     print("building CAGE (DINOv2-L), DP (ResNet-50 x 2) and RISE-lite at full size ...", flush=True)
     policies = {name: policy.to(device) for name, policy in build_policies(args.smoke).items()}
+    if args.compile_denoiser:  # on the device already: the mode (CUDA graphs or not) follows it
+        for name in ("CAGE", "DP"):
+            policies[f"{name}, compiled denoiser"] = copy.deepcopy(policies[name])
+            policies[f"{name}, compiled denoiser"].compile_denoiser()
     samples = measure(policies, device, args.repeats, precisions)
     meta = {
         "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
@@ -288,6 +308,7 @@ def main(argv: list[str] | None = None) -> None:
         "torch": torch.__version__,
         "repeats": args.repeats,
         "smoke": args.smoke,
+        "compile_denoiser": args.compile_denoiser,
         "steps": policies["DP"].num_inference_steps,
         "frames": [HEIGHT, WIDTH],
         "load_average_1min": {"before": load_before[0], "after": os.getloadavg()[0]},  # other jobs' load

@@ -191,22 +191,23 @@ def test_conditional_unet_shift_only_film_and_bad_arguments():
 
 
 def test_a_fixed_condition_gives_the_same_noise_and_projects_each_key_value_once():
-    """One prediction's DDIM loop: the keys and values of the condition, computed at the first step, serve
-    every later step, with the outputs of the unfixed condition."""
+    """One prediction's DDIM loop: the keys and values of the condition, all computed before the first step,
+    serve every step, with the outputs of the unfixed condition."""
     torch.manual_seed(0)
     unet = AttnUnet1D(**SMALL).eval()
     cond = torch.randn(2, 3, 16)
-    fixed = unet.fix_condition(cond)
     calls = []
     hooks = [
         m.cross_attn.to_k.register_forward_hook(lambda *_: calls.append(1))
         for m in unet.modules()
         if getattr(m, "cross_attn", None) is not None
     ]
+    fixed = unet.fix_condition(cond)
+    assert hooks and len(calls) == len(hooks)  # every cross-attention's, before the loop
     for step in (90, 50, 10):
         sample = torch.randn(2, 20, 10)
         assert torch.allclose(unet(sample, step, fixed), unet(sample, step, cond), atol=1e-6)
     for hook in hooks:
         hook.remove()
-    # Unfixed: every cross-attention projects at each of the 3 steps; fixed: once each.
-    assert hooks and len(calls) == 4 * len(hooks)
+    # Unfixed: every cross-attention projects at each of the 3 steps; fixed: no more.
+    assert len(calls) == 4 * len(hooks)

@@ -4,6 +4,7 @@ all cameras, keys and values fixed over the DDIM loop; the same actions as the p
 from __future__ import annotations
 
 import copy
+import warnings
 
 import pytest
 import torch
@@ -85,8 +86,7 @@ def test_unmerged_encoder_takes_every_camera_in_one_call() -> None:
 
 def test_cached_dp_predicts_the_plain_actions() -> None:
     torch.manual_seed(0)
-    policy = DP(encoder="cnn", cnn_channels=(8, 8), feature_dim=16, image_size=28, resize_size=32,
-                unet_down_dims=(16, 32), num_inference_steps=3)  # fmt: skip
+    policy = tiny_dp()
     cached, plain = cached_and_plain(policy)
     for obs in sliding_windows(policy, steps=6, interval=2):
         noise = torch.randn(2, policy.action_horizon, 10)
@@ -106,3 +106,54 @@ def test_training_never_reads_the_cache() -> None:
               for c in policy.cameras}  # fmt: skip
     policy.image_tokens(images)
     assert policy.token_cache.hits == policy.token_cache.misses == 0
+
+
+def tiny_dp() -> DP:
+    return DP(encoder="cnn", cnn_channels=(8, 8), feature_dim=16, image_size=28, resize_size=32,
+              unet_down_dims=(16, 32), num_inference_steps=3)  # fmt: skip
+
+
+@pytest.mark.parametrize("make", [tiny_cage, tiny_dp], ids=["cage", "dp"])
+def test_compiled_denoiser_predicts_the_eager_actions_from_one_graph(make) -> None:
+    """Every DDIM step of every prediction runs one traced graph: the condition's keys and values are all
+    computed before the loop, nothing breaks the graph, and a new observation does not retrace."""
+    torch.manual_seed(0)
+    eager = make().eval()
+    eager.prepare_for_inference()
+    compiled = copy.deepcopy(eager)
+    graphs = []
+
+    def backend(graph_module: torch.fx.GraphModule, example_inputs: list) -> object:
+        graphs.append(graph_module)
+        return graph_module.forward  # run as traced: the graph, without a compiler
+
+    compiled.compile_denoiser(backend=backend)
+    for obs in sliding_windows(eager, steps=5, interval=2):
+        noise = torch.randn(2, eager.action_horizon, 10)
+        actions = compiled.predict_action(obs, noise=noise)
+        assert torch.allclose(actions, eager.predict_action(obs, noise=noise), atol=1e-5)
+    assert len(graphs) == 1
+    assert compiled.compiled_denoiser.compiled is not None  # never fell back to eager
+
+
+def test_denoiser_that_fails_to_compile_runs_eagerly_after_one_warning() -> None:
+    torch.manual_seed(0)
+    eager = tiny_dp().eval()
+    eager.prepare_for_inference()
+    policy = copy.deepcopy(eager)
+
+    def broken(graph_module: torch.fx.GraphModule, example_inputs: list) -> object:
+        raise RuntimeError("no C++ compiler found")
+
+    policy.compile_denoiser(backend=broken)
+    windows = sliding_windows(eager, steps=2, interval=1)
+    with pytest.warns(
+        UserWarning, match=r"compiled denoiser failed \(RuntimeError: no C\+\+ compiler found\)"
+    ):
+        first = next(windows)
+        noise = torch.randn(2, eager.action_horizon, 10)
+        actions = policy.predict_action(first, noise=noise)
+    assert torch.allclose(actions, eager.predict_action(first, noise=noise), atol=1e-5)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # eager from now on: no second warning, no second attempt
+        policy.predict_action(next(windows))

@@ -114,10 +114,17 @@ class InferenceProcess:
         device: torch device of the policy.
         threads: torch threads of the process.
         start_timeout_s: how long loading the policy may take.
+        compile_denoiser: run the denoiser compiled (`DiffusionPolicy.compile_denoiser`: CUDA graphs on a
+            GPU); the first prediction compiles it, and the loop holds the arm until it arrives.
     """
 
     def __init__(
-        self, policy_folder: str | Path, device: str = "cpu", threads: int = 1, start_timeout_s: float = 300.0
+        self,
+        policy_folder: str | Path,
+        device: str = "cpu",
+        threads: int = 1,
+        start_timeout_s: float = 300.0,
+        compile_denoiser: bool = False,
     ):
         import torch.multiprocessing as mp
 
@@ -125,7 +132,7 @@ class InferenceProcess:
         self.requests, self.results = context.Queue(maxsize=1), context.Queue()
         self.process = context.Process(
             target=_serve,
-            args=(str(policy_folder), device, threads, self.requests, self.results),
+            args=(str(policy_folder), device, threads, compile_denoiser, self.requests, self.results),
             daemon=True,
         )
         self.process.start()
@@ -177,7 +184,9 @@ class InferenceProcess:
             self.process.join(timeout=5)
 
 
-def _serve(folder: str, device: str, threads: int, requests: Any, results: Any) -> None:
+def _serve(
+    folder: str, device: str, threads: int, compile_denoiser: bool, requests: Any, results: Any
+) -> None:
     """The inference process: load the policy, then answer requests until a None arrives."""
     import torch
 
@@ -186,6 +195,8 @@ def _serve(folder: str, device: str, threads: int, requests: Any, results: Any) 
         from cage.policies import DiffusionPolicy
 
         policy = DiffusionPolicy.from_pretrained(folder, map_location=device).eval()
+        if compile_denoiser:
+            policy.compile_denoiser()
     except Exception:  # reported to the loop, which stops
         results.put(("error", -1, traceback.format_exc()))
         return

@@ -19,6 +19,7 @@ def deploy_sim(
     seed: int = 0,
     device: str = "cpu",
     threads: int = 1,
+    compile_denoiser: bool = False,
     max_steps: int | None = None,
     out: str = "outputs/deploy",
     config: DeployConfig | None = None,
@@ -32,6 +33,8 @@ def deploy_sim(
         seed: the object positions.
         device: torch device of the inference process.
         threads: torch threads of the inference process.
+        compile_denoiser: compile the denoiser in the inference process (CUDA graphs on a GPU; the first
+            prediction compiles it).
         max_steps: ticks before the session ends (default: the task's).
         out: folder of ``deploy_log.json``.
         config: the loop's settings (rate, prediction interval, deadline, ensemble, ready pose).
@@ -58,7 +61,7 @@ def deploy_sim(
     size = recorded_image_size(manifest, meta.cameras) or meta.resize_size
     rig = SimRig(task, level, size, seed, jpeg_quality=(manifest or {}).get("jpeg_quality"))
     try:
-        inference = InferenceProcess(folder, device, threads)
+        inference = InferenceProcess(folder, device, threads, compile_denoiser=compile_denoiser)
         try:
             cameras = {name: rig.cameras[name] for name in meta.cameras}
             log = run_loop(rig.robot, rig.gripper, cameras, inference, meta.obs_horizon, config, postprocess,

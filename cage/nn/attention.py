@@ -15,6 +15,8 @@ passed to `scaled_dot_product_attention`; and this block has no sub-layer the of
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 import torch
 import torch.nn.functional as F
 from einops import rearrange
@@ -27,24 +29,23 @@ def _check_dropout(dropout: float) -> None:
 
 
 class FixedCondition:
-    """Condition tokens (B, M, Dc) whose key and value projections each attention computes once.
+    """Condition tokens (B, M, Dc) with each cross-attention's key and value projections of them.
 
     The DDIM loop calls the denoiser at every step with the same condition: its keys and values are the
-    same at all steps (`AttnUnet1D.fix_condition` makes one per prediction).
+    same at all steps, so `AttnUnet1D.fix_condition` computes them once per prediction, all before the
+    first step (nothing is written during the loop, which a compiled or CUDA-graph denoiser needs).
     """
 
-    def __init__(self, tokens: torch.Tensor) -> None:
+    def __init__(self, tokens: torch.Tensor, attentions: Iterable[MultiHeadAttention]) -> None:
         self.tokens = tokens
-        self._key_values: dict[MultiHeadAttention, tuple[torch.Tensor, torch.Tensor]] = {}
+        self._key_values = {attention: attention.key_value(tokens) for attention in attentions}
 
     @property
     def shape(self) -> torch.Size:
         return self.tokens.shape
 
     def key_value(self, attention: MultiHeadAttention) -> tuple[torch.Tensor, torch.Tensor]:
-        """``attention``'s (B, h, M, d) keys and values of the tokens, computed at its first call."""
-        if attention not in self._key_values:
-            self._key_values[attention] = attention.key_value(self.tokens)
+        """``attention``'s (B, h, M, d) keys and values of the tokens."""
         return self._key_values[attention]
 
 

@@ -154,9 +154,10 @@ class AttnUnet1D(nn.Module):
                         module.weight.div_(math.sqrt(2.0 * depth))
 
     def fix_condition(self, cond: torch.Tensor) -> FixedCondition:
-        """(B, M, cond_dim) condition tokens, normalized, whose cross-attention keys and values are computed
-        at the first denoising step and reused at the others (one prediction's DDIM loop)."""
-        return FixedCondition(self.cond_norm(cond))
+        """(B, M, cond_dim) condition tokens, normalized, with every cross-attention's keys and values of
+        them, for all the denoising steps of one prediction."""
+        blocks = [m for m in self.modules() if isinstance(m, TransformerBlock) and m.cross_attn is not None]
+        return FixedCondition(self.cond_norm(cond), [block.cross_attn for block in blocks])
 
     def forward(
         self, sample: torch.Tensor, timestep: torch.Tensor | int | float, cond: torch.Tensor | FixedCondition

@@ -9,7 +9,7 @@ A subclass says what it observes (`data_spec`), how it encodes observations and 
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -26,8 +26,10 @@ from cage.data.actions import ActionCodec, Representation, change_frame, invert_
 from cage.data.augment import FrameResize
 from cage.data.observation import camera_extrinsics, observation_batch
 from cage.data.spec import DataSpec
+from cage.policies.compiled import CompiledDenoiser
 from cage.policies.folder import jsonable_config, load_policy, per_axis_reach, save_policy
 from cage.policies.frame_cache import FrameTokenCache
+from cage.policies.optim import parameter_groups
 
 ACTION_ERRORS = ("xyz_error_m", "rotation_error_deg", "width_error_m")  # val/ and test/ metrics
 CHECKPOINT_MANIFEST_KEY = "cage_data_manifest"  # the training data's manifest inside a checkpoint
@@ -103,6 +105,7 @@ class DiffusionPolicy(pl.LightningModule):
         self.action_codec = ActionCodec(action_representation)
         self.data_manifest: dict[str, Any] | None = None
         self.token_cache: FrameTokenCache | None = None  # set by `prepare_for_inference`
+        self.compiled_denoiser: CompiledDenoiser | None = None  # set by `compile_denoiser`
         # Means over every validation / test sample of all ranks (torchmetrics syncs them under DDP); their
         # states are not persistent, so weights and checkpoints are unchanged.
         self.val_errors = nn.ModuleDict({name: MeanMetric() for name in ACTION_ERRORS})
@@ -156,6 +159,19 @@ class DiffusionPolicy(pl.LightningModule):
         """
         if hasattr(getattr(self, "encoder", None), "encode_frames"):
             self.token_cache = FrameTokenCache()
+
+    def compile_denoiser(self, mode: str | None = None, backend: str | Callable = "inductor") -> None:
+        """From now on, `sample_actions` calls `predict_noise` compiled into one graph (`torch.compile`).
+
+        At batch 1 on a GPU the denoising calls of a prediction are launch-bound: ``mode`` None picks
+        "reduce-overhead" there (CUDA graphs; every step's inputs are ready before the loop, see
+        `FixedCondition`) and torch's default mode elsewhere (on a CPU it gains nothing measurable). The
+        graph is built at the first prediction, again for a new batch size or dtype. If compiling or the
+        compiled call fails, that is warned about once and the denoiser runs eagerly from then on.
+        """
+        if mode is None and self.device.type == "cuda":
+            mode = "reduce-overhead"
+        self.compiled_denoiser = CompiledDenoiser(self.predict_noise, type(self).__name__, mode, backend)
 
     def reset(self) -> None:
         """Forget the frames of earlier predictions (at the start of an episode)."""
@@ -229,7 +245,8 @@ class DiffusionPolicy(pl.LightningModule):
         actions = actions * scheduler.init_noise_sigma
         for t in scheduler.timesteps:
             timesteps = torch.full((batch_size,), int(t), device=device, dtype=torch.long)
-            predicted = self.predict_noise(actions, timesteps, cond, batch).float()
+            predicted = (self.compiled_denoiser or self.predict_noise)(actions, timesteps, cond, batch)
+            predicted = predicted.float()
             actions = scheduler.step(predicted, t, actions).prev_sample
         return actions
 
@@ -348,21 +365,9 @@ class DiffusionPolicy(pl.LightningModule):
         return {name: error.mean(dim=-1) for name, error in zip(ACTION_ERRORS, errors, strict=True)}
 
     def configure_optimizers(self) -> dict[str, Any]:
-        encoder_ids = {id(p) for p in self.encoder_parameters()}
-        groups: dict[tuple[bool, bool], list[nn.Parameter]] = {}
-        for module in self.modules():
-            for name, param in module.named_parameters(recurse=False):
-                if not param.requires_grad:
-                    continue
-                groups.setdefault((id(param) in encoder_ids, not decays(module, name)), []).append(param)
-        param_groups = [
-            {
-                "params": params,
-                "lr": self.lr * (self.encoder_lr_ratio if is_encoder else 1.0),
-                "weight_decay": 0.0 if no_decay else self.weight_decay,
-            }
-            for (is_encoder, no_decay), params in sorted(groups.items())
-        ]
+        param_groups = parameter_groups(
+            self, self.encoder_parameters(), self.lr, self.weight_decay, self.encoder_lr_ratio
+        )
         # The fused kernel: one pass over every tensor (AdamW's per-tensor loop cost 29 ms a step on 2 CPU
         # cores, fused 8 ms). Lightning refuses gradient clipping with it under mixed precision (it unscales
         # inside its step), so mixed-precision fits keep the default.
@@ -442,16 +447,3 @@ def _copy_bounds(source: ActionCodec, target: ActionCodec) -> None:
         float(source.width_max),
         source.reach.tolist(),
     )
-
-
-# Modules whose weight matrices get weight decay (minGPT's rule, as the official CAGE code's optim groups):
-# everything else, biases, norms, embeddings and parameters held directly (positional embeddings, latents,
-# tokens), gets none. By type, never by name: a Linear of the diffusion-step MLP is a weight like any other.
-DECAYED_MODULES = (nn.Linear, nn.Conv1d, nn.Conv2d, nn.Conv3d, nn.ConvTranspose1d, nn.ConvTranspose2d)
-
-
-def decays(module: nn.Module, name: str) -> bool:
-    """Whether parameter ``name`` held directly by ``module`` gets weight decay."""
-    if isinstance(module, nn.MultiheadAttention):
-        return name in ("in_proj_weight", "q_proj_weight", "k_proj_weight", "v_proj_weight")
-    return isinstance(module, DECAYED_MODULES) and name == "weight"

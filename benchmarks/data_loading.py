@@ -10,8 +10,9 @@ process (samples/s per DataLoader worker), at the paper's window: T_o 4, T_a 20,
   loader only decodes; the augmentation's own cost per batch on ``--device`` is reported beside it;
 - per-window: the same stream, augmentation and collation, but every window decodes and resizes its own
   T_o frames per camera (each frame then T_o times per pass, as a map-style dataset of windows does);
-- raw decode: only JPEG decoding of every frame, with the loader's decoder (`cage.data.shards.decode_jpeg`),
-  as samples/s of one new frame per camera and window (a pass has about one window per frame).
+- raw decode: only JPEG decoding of every frame, with the loader's decoder
+  (`cage.data.frame_codec.decode_jpeg`), as samples/s of one new frame per camera and window (a pass has
+  about one window per frame).
 
     python benchmarks/data_loading.py [--episodes 12] [--frames 60] [--image_size 320]
         [--device cuda]
@@ -33,7 +34,8 @@ import torch
 
 from cage.data.augment import preprocess_frames
 from cage.data.datamodule import DemoDataModule
-from cage.data.shards import decode_jpeg, iter_records
+from cage.data.frame_codec import decode_jpeg
+from cage.data.shards import iter_records
 from cage.data.sources.synthetic import write_synthetic
 from cage.data.spec import DataSpec
 from cage.data.stream import WindowStream

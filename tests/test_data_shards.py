@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from cage.data.frame_codec import decode_jpeg
 from cage.data.shards import (
     ShardError,
-    decode_jpeg,
     iter_episodes,
     load_manifest,
     resolve_shards,

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from cage.constants import IMAGES
-from cage.data.shards import iter_episodes, jpeg_round_trip, resolve_shards, write_shards
+from cage.data.frame_codec import jpeg_round_trip
+from cage.data.shards import iter_episodes, resolve_shards, write_shards
 from cage.data.sources.synthetic import synthetic_episodes
 from cage.evaluation import evaluate
 from cage.evaluation.recorded import RecordedFrames, recorded_image_size

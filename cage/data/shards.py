@@ -14,7 +14,7 @@ Writing is atomic at the level of the set: everything is written into a staging 
 into place, the manifest last, so a folder with a manifest always holds a complete set. Reading goes
 through webdataset's tar iterators; every failure names the file (and the episode key) it came from.
 The manifest side (loading, shard selection, header checks) lives in `cage.data.manifest` and is
-re-exported here.
+re-exported here; the frames' codecs in `cage.data.frame_codec`.
 """
 
 from __future__ import annotations
@@ -31,12 +31,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import simplejpeg
-from PIL import Image
 from webdataset import tariterators
 from webdataset.writer import TarWriter
 
 from cage.data.episode import Episode
+from cage.data.frame_codec import decode_jpeg, decode_png, encode_jpeg, encode_png, jpeg_size
 from cage.data.manifest import (
     DEPTH_SCALE,
     FORMAT,
@@ -224,10 +223,10 @@ def _encode_episode(episode: Episode, quality: int) -> dict[str, bytes]:
     files: dict[str, bytes] = {}
     for camera, frames in episode.frames.items():
         for t, frame in enumerate(frames):
-            files[f"rgb.{camera}.{t:06d}.jpg"] = _image_bytes(Image.fromarray(frame), "JPEG", quality=quality)
+            files[f"rgb.{camera}.{t:06d}.jpg"] = encode_jpeg(frame, quality)
     for camera, depth in episode.depth.items():
         for t, frame in enumerate(depth):
-            files[f"depth.{camera}.{t:06d}.png"] = _image_bytes(Image.fromarray(frame), "PNG")
+            files[f"depth.{camera}.{t:06d}.png"] = encode_png(frame)
     for name, array in (
         ("proprio", episode.proprio),
         ("action", episode.action),
@@ -240,35 +239,6 @@ def _encode_episode(episode: Episode, quality: int) -> dict[str, bytes]:
         files[f"extrinsics.{camera}.npy"] = _npy_bytes(matrix)
     files["metadata.json"] = json.dumps(episode.metadata).encode()
     return files
-
-
-def decode_jpeg(data: bytes, out: np.ndarray | None = None) -> np.ndarray:
-    """A JPEG file's bytes -> uint8 (H, W, 3) RGB, decoded into ``out`` when it is given.
-
-    libjpeg-turbo through simplejpeg, at its defaults (the integer IDCT, fancy upsampling): the pixels
-    PIL's decoder gives (every frame of make demo's shards compared), without PIL's copy out of its image.
-
-    Raises:
-        ValueError: the data is not a whole JPEG, or ``out`` does not fit it.
-    """
-    return simplejpeg.decode_jpeg(data, colorspace="RGB", buffer=out)
-
-
-def jpeg_size(data: bytes) -> tuple[int, int]:
-    """(height, width) of a JPEG file's image, from its header alone."""
-    height, width, *_ = simplejpeg.decode_jpeg_header(data)
-    return height, width
-
-
-def jpeg_round_trip(frame: np.ndarray, quality: int) -> np.ndarray:
-    """An RGB frame (H, W, 3) uint8 as a training sample holds it: JPEG-encoded at ``quality``, decoded."""
-    return decode_jpeg(_image_bytes(Image.fromarray(frame), "JPEG", quality=quality))
-
-
-def _image_bytes(image: Image.Image, fmt: str, **options: Any) -> bytes:
-    buffer = io.BytesIO()
-    image.save(buffer, fmt, **options)
-    return buffer.getvalue()
 
 
 def _npy_bytes(array: np.ndarray) -> bytes:
@@ -385,7 +355,7 @@ def decode_record(
         size, frames = layout[camera]["depth_size"], []
         for t in range(len(timestamps)):
             try:
-                array = np.asarray(Image.open(io.BytesIO(frame("depth", camera, t, "png"))))
+                array = decode_png(frame("depth", camera, t, "png"))
             except OSError as exc:
                 raise ShardError(f"{where}: cannot decode 'depth.{camera}.{t:06d}.png' ({exc})") from exc
             check_size("depth", camera, t, "png", array.shape, size)

@@ -12,7 +12,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 from cage.constants import IMAGES
-from cage.data.shards import jpeg_round_trip
+from cage.data.frame_codec import jpeg_round_trip
 
 
 def recorded_image_size(manifest: Mapping[str, Any] | None, cameras: Sequence[str]) -> int | None:

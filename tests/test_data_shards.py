@@ -220,7 +220,9 @@ def test_image_size_contradicting_the_manifest_is_named(copy_of_set):
     manifest = json.loads((copy_of_set / "manifest.json").read_text())
     manifest["cameras"]["in_hand"]["width"] = SIZE + 8
     (copy_of_set / "manifest.json").write_text(json.dumps(manifest))
-    with pytest.raises(ShardError, match=r"\[ep000000\]: 'rgb\.in_hand\.000000\.jpg' is 32x32 .* says 32x40"):
+    with pytest.raises(
+        ShardError, match=r"^\S+ \[ep000000\]: 'rgb\.in_hand\.000000\.jpg' is 32x32 .* says 32x40"
+    ):
         list(iter_episodes(resolve_shards(copy_of_set)))
 
 

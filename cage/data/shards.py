@@ -345,10 +345,12 @@ def decode_record(
         for t in range(len(frames)):
             data = frame("rgb", camera, t, "jpg")
             try:
-                check_size("rgb", camera, t, "jpg", jpeg_size(data), size)
-                decode_jpeg(data, out=frames[t])
+                shape = jpeg_size(data)
+                if list(shape) == size:
+                    decode_jpeg(data, out=frames[t])
             except ValueError as exc:
                 raise ShardError(f"{where}: cannot decode 'rgb.{camera}.{t:06d}.jpg' ({exc})") from exc
+            check_size("rgb", camera, t, "jpg", shape, size)
         return frames
 
     def depth(camera: str) -> np.ndarray:

@@ -16,7 +16,7 @@ from lightning.pytorch.loggers import MLFlowLogger
 from lightning.pytorch.utilities import rank_zero_info
 
 from cage import tracking
-from cage.constants import ACTION, CONFIG_FILENAME
+from cage.constants import ACTION, CONFIG_FILENAME, ENSEMBLE_HORIZON
 
 RECORDED_KEYS = ("seed_everything", "trainer", "data", "model", "ckpt_path")
 
@@ -303,7 +303,7 @@ class ClosedLoopSuccess(Callback):
         levels: str = "default",
         seed: int = 1,
         inference_interval: int = 1,
-        ensemble_horizon: int = 12,
+        ensemble_horizon: int = ENSEMBLE_HORIZON,
         max_steps: int | None = None,
     ) -> None:
         if every_n_epochs < 1 or trials < 1:

@@ -41,3 +41,10 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 
 # The resolved training config of a run, in its run folder and in every policy folder exported from it.
 CONFIG_FILENAME = "config.yaml"
+
+# The official evaluation's schedule (eval.py + eval-cage.yaml): a prediction every 4 control steps, the
+# first 12 steps of each chunk in the temporal ensemble, with these coefficients (translation, rotation,
+# width).
+INFERENCE_INTERVAL = 4
+ENSEMBLE_HORIZON = 12
+ENSEMBLE_K = (0.05, 0.05, -0.1)

@@ -26,9 +26,10 @@ from typing import Any
 
 import numpy as np
 
+from cage.constants import ENSEMBLE_HORIZON, ENSEMBLE_K, INFERENCE_INTERVAL
 from cage.deploy.hardware import Camera, Gripper, Robot, observe
 from cage.evaluation.control import ObservationHistory, PostProcess
-from cage.evaluation.ensemble import TemporalEnsemble
+from cage.evaluation.ensemble import TemporalEnsemble, check_schedule
 
 READY_ROT6D = (-1.0, 0.0, 0.0, 0.0, 1.0, 0.0)  # the official ready pose's R = diag(-1, 1, -1)
 
@@ -56,9 +57,9 @@ class DeployConfig:
     """
 
     hz: float = 10.0
-    inference_interval: int = 4
-    ensemble_horizon: int = 12
-    ensemble_k: tuple[float | None, float | None, float | None] = (0.05, 0.05, -0.1)
+    inference_interval: int = INFERENCE_INTERVAL
+    ensemble_horizon: int = ENSEMBLE_HORIZON
+    ensemble_k: tuple[float | None, float | None, float | None] = ENSEMBLE_K
     max_steps: int = 1000
     deadline_s: float = 0.4
     ready_pose: tuple[float, ...] | None = (0.4, 0.0, 0.22, *READY_ROT6D)
@@ -68,11 +69,7 @@ class DeployConfig:
     def __post_init__(self) -> None:
         if not (self.hz > 0 and self.deadline_s > 0 and self.max_steps >= 1):
             raise ValueError(f"need hz > 0, deadline_s > 0, max_steps >= 1: got {self}")
-        if not 1 <= self.inference_interval <= self.ensemble_horizon:
-            raise ValueError(
-                f"need 1 <= inference_interval <= ensemble_horizon, got {self.inference_interval=} "
-                f"{self.ensemble_horizon=}"
-            )
+        check_schedule(self.inference_interval, self.ensemble_horizon)
 
 
 @dataclass

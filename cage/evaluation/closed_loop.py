@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from cage.constants import ENSEMBLE_HORIZON, INFERENCE_INTERVAL
 from cage.evaluation.artifacts import level_video, write_report
 from cage.evaluation.control import Policy, PostProcess
 from cage.evaluation.positions import check_positions, load_positions, positions_document
@@ -46,8 +47,8 @@ def evaluate(
     trials: int = 15,
     out: str | Path | None = None,
     seed: int = 0,
-    inference_interval: int = 4,
-    ensemble_horizon: int = 12,
+    inference_interval: int = INFERENCE_INTERVAL,
+    ensemble_horizon: int = ENSEMBLE_HORIZON,
     video: bool = True,
     device: str = "cpu",
     level_names: Sequence[str] | str | None = None,
@@ -108,8 +109,8 @@ def evaluate_policy(
     levels: str = "default",
     trials: int = 15,
     seed: int = 0,
-    inference_interval: int = 4,
-    ensemble_horizon: int = 12,
+    inference_interval: int = INFERENCE_INTERVAL,
+    ensemble_horizon: int = ENSEMBLE_HORIZON,
     video: bool = True,
     max_steps: int | None = None,
     image_size: int | None = None,

@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from cage import tracking
+from cage.constants import ENSEMBLE_HORIZON, INFERENCE_INTERVAL
 from cage.evaluation.closed_loop import evaluate
 from cage.evaluation.plots import plot_curve
 from cage.utils import write_atomic
@@ -59,8 +60,8 @@ def learning_curve(
     seed: int = 0,
     device: str = "cpu",
     max_steps: int | None = None,
-    inference_interval: int = 4,
-    ensemble_horizon: int = 12,
+    inference_interval: int = INFERENCE_INTERVAL,
+    ensemble_horizon: int = ENSEMBLE_HORIZON,
     track: bool = True,
 ) -> dict[str, Any]:
     """Evaluate every kept checkpoint of a run at one level; write the curve.

@@ -19,11 +19,21 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from cage.constants import ACTION_DIM
+from cage.constants import ACTION_DIM, ENSEMBLE_HORIZON, ENSEMBLE_K
 from cage.data.actions import matrix_to_rot6d, rot6d_to_matrix
 
 # Slices of the 10-D pose that share one smoothing coefficient: translation, rotation, width.
 GROUPS = (slice(0, 3), slice(3, 9), slice(9, 10))
+
+
+def check_schedule(inference_interval: int, ensemble_horizon: int) -> None:
+    """A prediction every ``inference_interval`` steps must reach the next one: 1 <= interval <= horizon,
+    otherwise some steps are covered by no chunk at all."""
+    if not 1 <= inference_interval <= ensemble_horizon:
+        raise ValueError(
+            f"need 1 <= inference_interval <= ensemble_horizon, got {inference_interval=}, "
+            f"{ensemble_horizon=}"
+        )
 
 
 class TemporalEnsemble:
@@ -44,8 +54,8 @@ class TemporalEnsemble:
 
     def __init__(
         self,
-        horizon: int = 12,
-        k: float | Sequence[float | None] = (0.05, 0.05, -0.1),
+        horizon: int = ENSEMBLE_HORIZON,
+        k: float | Sequence[float | None] = ENSEMBLE_K,
         max_steps: int | None = None,
     ) -> None:
         if horizon < 1:

@@ -27,8 +27,9 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
+from cage.constants import ENSEMBLE_HORIZON, ENSEMBLE_K, INFERENCE_INTERVAL
 from cage.evaluation.control import ObservationHistory, Policy, PostProcess, stack
-from cage.evaluation.ensemble import TemporalEnsemble
+from cage.evaluation.ensemble import TemporalEnsemble, check_schedule
 from cage.evaluation.records import TrialRecord, VideoFrame
 
 
@@ -57,20 +58,15 @@ class RolloutConfig:
     """
 
     max_steps: int
-    inference_interval: int = 4
-    ensemble_horizon: int = 12
-    ensemble_k: tuple[float | None, float | None, float | None] = (0.05, 0.05, -0.1)
+    inference_interval: int = INFERENCE_INTERVAL
+    ensemble_horizon: int = ENSEMBLE_HORIZON
+    ensemble_k: tuple[float | None, float | None, float | None] = ENSEMBLE_K
     video_stride: int = 2
 
     def __post_init__(self) -> None:
         if self.max_steps < 1:
             raise ValueError(f"max_steps must be >= 1, got {self.max_steps=}")
-        if not 1 <= self.inference_interval <= self.ensemble_horizon:
-            # Otherwise some steps are covered by no chunk at all.
-            raise ValueError(
-                f"need 1 <= inference_interval <= ensemble_horizon, got {self.inference_interval=}, "
-                f"{self.ensemble_horizon=}"
-            )
+        check_schedule(self.inference_interval, self.ensemble_horizon)
         if self.video_stride < 1:
             raise ValueError(f"video_stride must be >= 1, got {self.video_stride=}")
 

@@ -11,7 +11,9 @@ import torch
 
 from cage import constants as K
 from cage.data.actions import matrix_to_pose10
-from cage.policies import DP, DiffusionPolicy
+from cage.deploy.runtime import warm_up
+from cage.policies import DP, DiffusionPolicy, RISELite
+from tests.test_policy_baselines import TINY_RISE, rise_batch
 from tests.test_policy_cage import tiny_cage
 
 
@@ -157,3 +159,35 @@ def test_denoiser_that_fails_to_compile_runs_eagerly_after_one_warning() -> None
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # eager from now on: no second warning, no second attempt
         policy.predict_action(next(windows))
+
+
+def tiny_rise_lite() -> RISELite:
+    policy = RISELite(**TINY_RISE)
+    policy.action_codec.set_bounds([-0.5, -0.5, 0.0], [0.5, 0.5, 1.0], 0.11)
+    _, camera_to_base = rise_batch(batch_size=1)
+    policy.data_manifest = {"cameras": {"fixed": {"camera_to_base": camera_to_base.tolist()}}}
+    return policy
+
+
+@pytest.mark.parametrize("make", [tiny_dp, tiny_rise_lite], ids=["dp", "rise_lite"])
+def test_warm_up_compiles_the_graph_real_observations_run_and_forgets_its_frames(make) -> None:
+    """The deployment runtime warms a compiled policy up on a blank observation before its loop starts: the
+    first real observation (other frame sizes, other depth) runs the graph already compiled."""
+    torch.manual_seed(0)
+    policy = make().eval()
+    policy.prepare_for_inference()
+    graphs = []
+    policy.compile_denoiser(backend=lambda graph_module, _: graphs.append(1) or graph_module.forward)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a warm-up that failed would only warn
+        warm_up(policy)
+    assert graphs == [1]
+    if policy.token_cache is not None:
+        assert len(policy.token_cache._tokens) == 0  # the blank frames are forgotten
+    spec = policy.data_spec
+    obs = next(sliding_windows(policy, steps=1, interval=1, batch=1))
+    if spec.depth_cameras:
+        batch, _ = rise_batch(batch_size=1)
+        obs = {**obs, K.DEPTH: batch[K.DEPTH], K.INTRINSICS: batch[K.INTRINSICS]}
+    assert torch.isfinite(policy.predict_action(obs)).all()
+    assert graphs == [1] and policy.compiled_denoiser.compiled is not None

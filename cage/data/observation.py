@@ -12,7 +12,7 @@ from typing import Any
 
 import torch
 
-from cage.constants import DEPTH, EXTRINSICS, IMAGES, INTRINSICS
+from cage.constants import DEPTH, EXTRINSICS, IMAGES, INTRINSICS, PROPRIO
 from cage.data.augment import eval_transform
 from cage.data.manifest import manifest_camera_to_base
 from cage.data.spec import DataSpec
@@ -50,6 +50,27 @@ def observation_batch(obs: dict[str, Any], spec: DataSpec, device: torch.device 
             c: torch.as_tensor(obs[key][c], dtype=torch.float32, device=device) for c in spec.depth_cameras
         }
     return batch
+
+
+def blank_observation(spec: DataSpec, batch_size: int = 1) -> dict[str, Any]:
+    """An observation of the shapes ``spec`` reads, of nothing: grey frames, the arm at rest, a flat scene
+    0.8 m in front of each depth camera. For warming a policy up (compiling) before the first real one.
+
+    Returns:
+        `predict_action`'s input: ``IMAGES`` camera -> uint8 (B, T_o, R, R, 3) with R ``spec.resize_size``,
+        ``PROPRIO`` (B, T_o, 10) and, for the depth cameras, ``DEPTH`` (B, T_o, R, R) and ``INTRINSICS``.
+    """
+    b, t, r = batch_size, spec.obs_horizon, spec.resize_size
+    rest = torch.tensor([0.4, 0.0, 0.22, -1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.08])  # the official ready pose
+    obs: dict[str, Any] = {
+        IMAGES: {c: torch.full((b, t, r, r, 3), 128, dtype=torch.uint8) for c in spec.cameras},
+        PROPRIO: rest.expand(b, t, 10).clone(),
+    }
+    if spec.depth_cameras:
+        intrinsics = torch.tensor([[r, 0.0, (r - 1) / 2], [0.0, r, (r - 1) / 2], [0.0, 0.0, 1.0]])
+        obs[DEPTH] = {c: torch.full((b, t, r, r), 0.8) for c in spec.depth_cameras}
+        obs[INTRINSICS] = {c: intrinsics.expand(b, 3, 3).clone() for c in spec.depth_cameras}
+    return obs
 
 
 def camera_extrinsics(

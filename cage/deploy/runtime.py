@@ -112,7 +112,7 @@ class InferenceProcess:
         threads: torch threads of the process.
         start_timeout_s: how long loading the policy may take.
         compile_denoiser: run the denoiser compiled (`DiffusionPolicy.compile_denoiser`: CUDA graphs on a
-            GPU); the first prediction compiles it, and the loop holds the arm until it arrives.
+            GPU), compiled while the policy loads (`warm_up`: within ``start_timeout_s``).
     """
 
     def __init__(
@@ -194,6 +194,7 @@ def _serve(
         policy = DiffusionPolicy.from_pretrained(folder, map_location=device).eval()
         if compile_denoiser:
             policy.compile_denoiser()
+            warm_up(policy)
     except Exception:  # reported to the loop, which stops
         results.put(("error", -1, traceback.format_exc()))
         return
@@ -207,6 +208,20 @@ def _serve(
             results.put(("error", step, traceback.format_exc()))
             return
         results.put(("chunk", step, chunk, time.perf_counter() - start))
+
+
+def warm_up(policy: Any) -> None:
+    """One prediction on a `blank_observation`, forgotten afterwards: what compiles at a first call (the
+    denoiser of `compile_denoiser`) does so before the loop starts, not while the arm waits for a chunk."""
+    import warnings
+
+    from cage.data.observation import blank_observation
+
+    try:
+        policy.predict_action(blank_observation(policy.data_spec))
+    except Exception as exc:  # only a head start: the first real prediction compiles instead
+        warnings.warn(f"warming {type(policy).__name__} up failed ({type(exc).__name__}: {exc})", stacklevel=2)
+    policy.reset()
 
 
 def run_loop(

@@ -33,8 +33,8 @@ def deploy_sim(
         seed: the object positions.
         device: torch device of the inference process.
         threads: torch threads of the inference process.
-        compile_denoiser: compile the denoiser in the inference process (CUDA graphs on a GPU; the first
-            prediction compiles it).
+        compile_denoiser: compile the denoiser in the inference process before the loop starts (CUDA graphs
+            on a GPU).
         max_steps: ticks before the session ends (default: the task's).
         out: folder of ``deploy_log.json``.
         config: the loop's settings (rate, prediction interval, deadline, ensemble, ready pose).

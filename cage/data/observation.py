@@ -12,7 +12,7 @@ from typing import Any
 
 import torch
 
-from cage.constants import DEPTH, EXTRINSICS, IMAGES, INTRINSICS, PROPRIO
+from cage.constants import DEPTH, EXTRINSICS, IMAGES, INTRINSICS, PROPRIO, READY_POSE, READY_WIDTH
 from cage.data.augment import eval_transform
 from cage.data.manifest import manifest_camera_to_base
 from cage.data.spec import DataSpec
@@ -53,7 +53,7 @@ def observation_batch(obs: dict[str, Any], spec: DataSpec, device: torch.device 
 
 
 def blank_observation(spec: DataSpec, batch_size: int = 1) -> dict[str, Any]:
-    """An observation of the shapes ``spec`` reads, of nothing: grey frames, the arm at rest, a flat scene
+    """An observation of the shapes ``spec`` reads, of nothing: grey frames, the ready pose, a flat scene
     0.8 m in front of each depth camera. For warming a policy up (compiling) before the first real one.
 
     Returns:
@@ -61,7 +61,7 @@ def blank_observation(spec: DataSpec, batch_size: int = 1) -> dict[str, Any]:
         ``PROPRIO`` (B, T_o, 10) and, for the depth cameras, ``DEPTH`` (B, T_o, R, R) and ``INTRINSICS``.
     """
     b, t, r = batch_size, spec.obs_horizon, spec.resize_size
-    rest = torch.tensor([0.4, 0.0, 0.22, -1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.08])  # the official ready pose
+    rest = torch.tensor([*READY_POSE, READY_WIDTH])
     obs: dict[str, Any] = {
         IMAGES: {c: torch.full((b, t, r, r, 3), 128, dtype=torch.uint8) for c in spec.cameras},
         PROPRIO: rest.expand(b, t, 10).clone(),

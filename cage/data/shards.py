@@ -346,7 +346,7 @@ def decode_record(
             data = frame("rgb", camera, t, "jpg")
             try:
                 shape = jpeg_size(data)
-                if list(shape) == size:
+                if list(shape) == size:  # another size is named below, never decoded into the array
                     decode_jpeg(data, out=frames[t])
             except ValueError as exc:
                 raise ShardError(f"{where}: cannot decode 'rgb.{camera}.{t:06d}.jpg' ({exc})") from exc

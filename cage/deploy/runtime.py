@@ -19,6 +19,7 @@ from __future__ import annotations
 import queue
 import time
 import traceback
+import warnings
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -26,12 +27,10 @@ from typing import Any
 
 import numpy as np
 
-from cage.constants import ENSEMBLE_HORIZON, ENSEMBLE_K, INFERENCE_INTERVAL
+from cage.constants import ENSEMBLE_HORIZON, ENSEMBLE_K, INFERENCE_INTERVAL, READY_POSE, READY_WIDTH
 from cage.deploy.hardware import Camera, Gripper, Robot, observe
 from cage.evaluation.control import ObservationHistory, PostProcess
 from cage.evaluation.ensemble import TemporalEnsemble, check_schedule
-
-READY_ROT6D = (-1.0, 0.0, 0.0, 0.0, 1.0, 0.0)  # the official ready pose's R = diag(-1, 1, -1)
 
 
 class InferenceError(RuntimeError):
@@ -62,8 +61,8 @@ class DeployConfig:
     ensemble_k: tuple[float | None, float | None, float | None] = ENSEMBLE_K
     max_steps: int = 1000
     deadline_s: float = 0.4
-    ready_pose: tuple[float, ...] | None = (0.4, 0.0, 0.22, *READY_ROT6D)
-    ready_width: float = 0.08
+    ready_pose: tuple[float, ...] | None = READY_POSE
+    ready_width: float = READY_WIDTH
     ready_ticks: int = 10
 
     def __post_init__(self) -> None:
@@ -213,14 +212,14 @@ def _serve(
 def warm_up(policy: Any) -> None:
     """One prediction on a `blank_observation`, forgotten afterwards: what compiles at a first call (the
     denoiser of `compile_denoiser`) does so before the loop starts, not while the arm waits for a chunk."""
-    import warnings
-
     from cage.data.observation import blank_observation
 
     try:
         policy.predict_action(blank_observation(policy.data_spec))
     except Exception as exc:  # only a head start: the first real prediction compiles instead
-        warnings.warn(f"warming {type(policy).__name__} up failed ({type(exc).__name__}: {exc})", stacklevel=2)
+        warnings.warn(
+            f"warming {type(policy).__name__} up failed ({type(exc).__name__}: {exc})", stacklevel=2
+        )
     policy.reset()
 
 

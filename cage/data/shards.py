@@ -50,6 +50,7 @@ from cage.data.manifest import (
     resolve_shards,
     verify_shards,
 )
+from cage.data.tar_members import iter_members
 from cage.utils import progress_bar
 
 __all__ = [
@@ -257,8 +258,8 @@ def iter_records(shards: Iterable[Path], keys: Collection[str] | None = None) ->
     """
     select = None if keys is None else (lambda name: name.partition(".")[0] in keys)
     for shard in shards:
-        streams = tariterators.url_opener([{"url": str(shard)}])
-        files = tariterators.tar_file_expander(streams, select_files=select)
+        url = str(shard)
+        files = ({"fname": name, "data": data, "__url__": url} for name, data in iter_members(shard, select))
         try:
             # lcase=False: camera names are case-sensitive parts of the file names.
             yield from tariterators.group_by_keys(files, lcase=False)

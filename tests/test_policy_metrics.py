@@ -3,14 +3,18 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+import torch
 
-from cage.policies.base import ACTION_ERRORS
+from cage.data.actions import matrix_to_rot6d, rot6d_to_matrix
+from cage.policies.metrics import ACTION_ERRORS, pose_errors
+from tests.conftest import random_rotations
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -65,3 +69,22 @@ def test_validation_errors_are_the_same_on_two_ranks_as_on_one(
         one, two = results[1][f"val/{name}"], results[2][f"val/{name}"]
         assert two == pytest.approx(one, rel=1e-5), name
     assert results[1]["val/xyz_error_m"] > 0.005  # the offsets were measured, not zeros
+
+
+def test_pose_errors_are_the_offsets_in_metres_and_degrees() -> None:
+    generator = torch.Generator().manual_seed(0)
+    rotations = matrix_to_rot6d(random_rotations(10, generator).float()).view(2, 5, 6)
+    target = torch.cat([torch.rand(2, 5, 3, generator=generator), rotations, torch.full((2, 5, 1), 0.04)], -1)
+    angle = math.radians(10.0)
+    turn = torch.tensor([[math.cos(angle), -math.sin(angle), 0.0], [math.sin(angle), math.cos(angle), 0.0],
+                         [0.0, 0.0, 1.0]])  # fmt: skip
+    rotation = rot6d_to_matrix(target[..., 3:9]) @ turn  # 10 degrees about each pose's own z
+    offset = torch.tensor([[0.03, 0.0, 0.04], [0.0, 0.0, 0.0]])  # 5 cm for the first sample, 0 for the second
+    predicted = torch.cat(
+        [target[..., :3] + offset[:, None], matrix_to_rot6d(rotation), target[..., 9:] + 0.01], -1
+    )
+    errors = pose_errors(predicted, target)
+    assert set(errors) == set(ACTION_ERRORS) and all(e.shape == (2,) for e in errors.values())
+    assert errors["xyz_error_m"].tolist() == pytest.approx([0.05, 0.0], abs=1e-6)
+    assert errors["rotation_error_deg"].tolist() == pytest.approx([10.0, 10.0], abs=1e-3)
+    assert errors["width_error_m"].tolist() == pytest.approx([0.01, 0.01], abs=1e-6)

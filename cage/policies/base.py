@@ -29,9 +29,9 @@ from cage.data.spec import DataSpec
 from cage.policies.compiled import CompiledDenoiser
 from cage.policies.folder import jsonable_config, load_policy, per_axis_reach, save_policy
 from cage.policies.frame_cache import FrameTokenCache
+from cage.policies.metrics import ACTION_ERRORS, pose_errors
 from cage.policies.optim import parameter_groups
 
-ACTION_ERRORS = ("xyz_error_m", "rotation_error_deg", "width_error_m")  # val/ and test/ metrics
 CHECKPOINT_MANIFEST_KEY = "cage_data_manifest"  # the training data's manifest inside a checkpoint
 
 
@@ -349,20 +349,10 @@ class DiffusionPolicy(pl.LightningModule):
         return poses if camera_to_base is None else change_frame(camera_to_base, poses)
 
     def action_errors(self, sampled: torch.Tensor, batch: dict[str, Any]) -> dict[str, torch.Tensor]:
-        """Per-sample errors (B,) of sampled actions against the demonstration, each the mean over the
-        chunk, in the robot frame: ``ACTION_ERRORS`` (metres, degrees, metres)."""
+        """Per-sample errors (B,) of sampled actions against the demonstration, in the robot frame
+        (`pose_errors`)."""
         predicted = self._decode_to_robot_frame(sampled, batch)
-        target = self._decode_to_robot_frame(batch[K.ACTION], batch)
-        pose_p, width_p = pose10_to_matrix(predicted)
-        pose_t, width_t = pose10_to_matrix(target)
-        relative = pose_p[..., :3, :3].transpose(-1, -2) @ pose_t[..., :3, :3]
-        cos = ((relative.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1.0, 1.0)
-        errors = (
-            (pose_p[..., :3, 3] - pose_t[..., :3, 3]).norm(dim=-1),
-            torch.rad2deg(torch.acos(cos)),
-            (width_p - width_t).abs(),
-        )
-        return {name: error.mean(dim=-1) for name, error in zip(ACTION_ERRORS, errors, strict=True)}
+        return pose_errors(predicted, self._decode_to_robot_frame(batch[K.ACTION], batch))
 
     def configure_optimizers(self) -> dict[str, Any]:
         param_groups = parameter_groups(

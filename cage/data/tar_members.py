@@ -48,7 +48,7 @@ def iter_members(
             if kind in (b"L", b"x"):  # the next member's long name, or its POSIX extended attributes
                 data = _read(file, size)
                 if kind == b"L":
-                    long_name = data.rstrip(b"\0").decode("utf-8", "surrogateescape")
+                    long_name = data.split(b"\0", 1)[0].decode("utf-8", "surrogateescape")
                 else:
                     pax = _pax_records(data)
             else:

@@ -81,6 +81,8 @@ def test_a_cut_or_damaged_tar_fails_clearly(tmp_path):
     cut.write_bytes(data[: 512 + 100])  # inside the first member's data
     with pytest.raises(tarfile.ReadError, match="cut short"):
         list(iter_members(cut))
+    with pytest.raises(tarfile.ReadError, match="cut short"):  # also where the cut member is skipped
+        list(iter_members(cut, select=lambda name: False))
     damaged = bytearray(data)
     damaged[512 + 1024 + 10] ^= 0xFF  # the second member's header, past the first member's 800 bytes
     (tmp_path / "damaged.tar").write_bytes(bytes(damaged))

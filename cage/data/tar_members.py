@@ -9,6 +9,7 @@ compressed tar, say) is read through `tarfile` instead, as webdataset reads it.
 
 from __future__ import annotations
 
+import os
 import re
 import tarfile
 from collections.abc import Callable, Iterator
@@ -32,6 +33,7 @@ def iter_members(
         tarfile.ReadError: a header fails its checksum or is cut short, or a member's data is cut short.
     """
     with open(path, "rb") as file:
+        file_size = os.fstat(file.fileno()).st_size
         header = file.read(BLOCK)
         if not header:
             raise tarfile.ReadError("empty file")
@@ -57,8 +59,8 @@ def iter_members(
                 regular = kind in _REGULAR and not name.endswith("/")
                 if regular and not _META.match(name) and (select is None or select(name)):
                     yield name, _read(file, size)
-                else:  # skipped without reading: a cut file shows at the next header
-                    file.seek(_padded(size), 1)
+                elif file.seek(_padded(size), 1) > file_size:  # skipped without reading
+                    raise tarfile.ReadError(f"unexpected end of data: a member cut short at byte {file_size}")
                 long_name, pax = None, {}
             header = file.read(BLOCK)
 

@@ -14,7 +14,9 @@ process (samples/s per DataLoader worker), at the paper's window: T_o 4, T_a 20,
   (`cage.data.frame_codec.decode_jpeg`), as samples/s of one new frame per camera and window (a pass has
   about one window per frame).
 
-    python benchmarks/data_loading.py [--episodes 12] [--frames 60] [--image_size 320]
+Each rate is the median of ``--rounds`` whole passes, the loaders taking turns within a round.
+
+    python benchmarks/data_loading.py [--episodes 12] [--frames 60] [--image_size 320] [--rounds 3]
         [--device cuda]
 """
 
@@ -23,6 +25,7 @@ from __future__ import annotations
 import argparse
 import io
 import json
+import statistics
 import sys
 import tempfile
 import time
@@ -138,6 +141,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--image_size", type=int, default=320, help="side of the recorded frames")
     parser.add_argument("--batch_size", type=int, default=16)
     parser.add_argument("--batches", type=int, default=20, help="batches the device augmentation is timed on")
+    parser.add_argument("--rounds", type=int, default=3, help="passes of each loader (medians reported)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (one loader worker's share)")
     parser.add_argument("--device", default="cpu", help="where augment_on='device' augments (cpu, cuda)")
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
@@ -160,17 +164,26 @@ def main(argv: list[str] | None = None) -> None:
             shuffle=True, augmenter=stream.augmenter, seed=stream.seed,
         )  # fmt: skip
         torch_loader = torch.utils.data.DataLoader(per_window_stream, batch_size=None, num_workers=0)
-        in_loader = samples_per_second(datamodules["loader"].train_dataloader())
-        on_device = samples_per_second(datamodules["device"].train_dataloader())
-        per_window = samples_per_second(torch_loader)
-        raw = raw_decode(shards, args.episodes * args.frames * len(SPEC.cameras)) / len(SPEC.cameras)
+        frames = args.episodes * args.frames * len(SPEC.cameras)
+        passes = {
+            "DemoDataModule, augmenting in the loader": lambda: samples_per_second(
+                datamodules["loader"].train_dataloader()
+            ),
+            "DemoDataModule, augmenting on the device (the loader's part)": lambda: samples_per_second(
+                datamodules["device"].train_dataloader()
+            ),
+            "per-window decode": lambda: samples_per_second(torch_loader),
+            "raw JPEG decode": lambda: raw_decode(shards, frames) / len(SPEC.cameras),
+        }
+        # Each round times every loader once, in turn, so that a change of the machine's speed (a shared
+        # machine's varies by 1.5x within minutes) reaches all alike; the table reports medians.
+        rounds: dict[str, list[float]] = {name: [] for name in passes}
+        for _ in range(args.rounds):
+            for name, one_pass in passes.items():
+                rounds[name].append(one_pass())
         augmentation_ms = augmentation_ms_per_batch(datamodules["device"], args.device, args.batches)
-    rates = {
-        "DemoDataModule, augmenting in the loader": in_loader,
-        "DemoDataModule, augmenting on the device (the loader's part)": on_device,
-        "per-window decode": per_window,
-        "raw JPEG decode": raw,
-    }
+    rates = {name: statistics.median(rates) for name, rates in rounds.items()}
+    in_loader, on_device, per_window, raw = rates.values()
     ratios = {
         "DemoDataModule (device augmentation) / per-window": on_device / per_window,
         "DemoDataModule (device augmentation) / raw decode": on_device / raw,
@@ -178,7 +191,8 @@ def main(argv: list[str] | None = None) -> None:
     }
     lines = [
         f"Data loading, samples/s in one process ({args.threads} torch thread), T_o 4, 2 cameras, "
-        f"{args.image_size} px JPEG frames -> 256 -> 224 crops, colour jitter, batch {args.batch_size}.",
+        f"{args.image_size} px JPEG frames -> 256 -> 224 crops, colour jitter, batch {args.batch_size}; "
+        f"median of {args.rounds} passes each.",
         "",
         "| loader | samples/s |",
         "|---|---:|",
@@ -196,6 +210,7 @@ def main(argv: list[str] | None = None) -> None:
         **vars(args),
         "out": str(args.out),
         "samples_per_s": rates,
+        "samples_per_s_by_round": rounds,
         "ratios": ratios,
         "device_augmentation_ms_per_batch": augmentation_ms,
     }

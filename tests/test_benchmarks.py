@@ -38,11 +38,15 @@ def test_train_step_reports_time_and_what_the_average_holds(tmp_path, monkeypatc
 
 
 def test_data_loading_compares_the_data_module_with_per_window_decoding(tmp_path, monkeypatch) -> None:
-    argv = ["--episodes", "2", "--frames", "12", "--image_size", "32", "--batch_size", "2", "--batches", "2"]
+    argv = ["--episodes", "2", "--frames", "12", "--image_size", "32", "--batch_size", "2", "--batches", "2",
+            "--rounds", "2"]  # fmt: skip
     run_script("data_loading.py", [*argv, "--out", str(tmp_path)], monkeypatch)
     record = json.loads((tmp_path / "data_loading.json").read_text())
     assert [name.split(",")[0] for name in record["samples_per_s"]] == [
         "DemoDataModule", "DemoDataModule", "per-window decode", "raw JPEG decode"
     ]  # fmt: skip
     assert all(rate > 0 for rate in record["samples_per_s"].values())
+    assert {name: len(rates) for name, rates in record["samples_per_s_by_round"].items()} == dict.fromkeys(
+        record["samples_per_s"], 2
+    )
     assert record["device_augmentation_ms_per_batch"] > 0

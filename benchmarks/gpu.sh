@@ -14,5 +14,5 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv
 "$PY" benchmarks/train_step.py --policy full --device cuda --precision bf16 --batch 16 64 --steps 5 \
   --gradient_checkpointing --out "$OUT"
 "$PY" benchmarks/latency.py --device cuda --repeats 3 --compile_denoiser --out "$OUT"
-"$PY" benchmarks/data_loading.py --device cuda --out "$OUT"
+"$PY" benchmarks/data_loading.py --device cuda --rounds 1 --out "$OUT"
 ls "$OUT"

@@ -20,6 +20,8 @@ batch leaves the loader with ``IMAGES`` at the stored side R (B, T_o, 3, R, R) a
 of B Python ints; `DemoDataModule.on_after_batch_transfer` augments and crops them to S and drops the key.
 """
 
+from typing import Literal
+
 IMAGES = "images"
 DEPTH = "depth"
 INTRINSICS = "intrinsics"
@@ -53,3 +55,6 @@ ENSEMBLE_K = (0.05, 0.05, -0.1)
 # down (R = diag(-1, 1, -1), as rot6d), the gripper open 8 cm.
 READY_POSE = (0.4, 0.0, 0.22, -1.0, 0.0, 0.0, 0.0, 1.0, 0.0)
 READY_WIDTH = 0.08
+
+# The precisions a prediction runs in, by Lightning's names (``trainer.precision``): float32, bf16 autocast.
+InferencePrecision = Literal["32-true", "bf16-mixed"]

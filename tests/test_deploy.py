@@ -26,9 +26,11 @@ def test_cage_deploy_drives_the_simulator_at_its_rate_and_logs_latency(
     policy_folder, tmp_path, capsys
 ) -> None:
     code = main(["deploy", "--policy", str(policy_folder), "--robot", "sim", "--task", "transport",
-                 "--max_steps", "12", "--config.ready_ticks", "2", "--out", str(tmp_path)])  # fmt: skip
+                 "--max_steps", "12", "--config.ready_ticks", "2", "--precision", "bf16-mixed",
+                 "--out", str(tmp_path)])  # fmt: skip
     assert code == 0
     log = json.loads((tmp_path / "deploy_log.json").read_text())
+    assert log["precision"] == "bf16-mixed"
     assert (
         log["steps"] == 12
         and log["stopped_by"] == "max_steps"

@@ -191,3 +191,24 @@ def test_warm_up_compiles_the_graph_real_observations_run_and_forgets_its_frames
         obs = {**obs, K.DEPTH: batch[K.DEPTH], K.INTRINSICS: batch[K.INTRINSICS]}
     assert torch.isfinite(policy.predict_action(obs)).all()
     assert graphs == [1] and policy.compiled_denoiser.compiled is not None
+
+
+def test_bf16_predictions_run_the_networks_in_bf16_near_the_float32_actions() -> None:
+    torch.manual_seed(0)
+    policy = tiny_cage(obs_horizon=2).eval()
+    policy.prepare_for_inference()
+    outputs = []
+    policy.noise_predictor.register_forward_hook(lambda _module, _args, out: outputs.append(out.dtype))
+    obs = next(sliding_windows(policy, 1, 1))
+    noise = torch.randn(2, policy.action_horizon, 10)
+    fp32 = policy.predict_action(obs, noise=noise)
+    encoded = policy.token_cache.misses
+    policy.set_inference_precision("bf16-mixed")
+    bf16 = policy.predict_action(obs, noise=noise)
+    steps = policy.num_inference_steps
+    assert outputs == [torch.float32] * steps + [torch.bfloat16] * steps
+    assert policy.token_cache.misses == 2 * encoded  # float32 tokens are not served to a bf16 prediction
+    assert bf16.dtype == torch.float32 and torch.isfinite(bf16).all()
+    assert torch.allclose(bf16, fp32, atol=0.1 * float(fp32.abs().max()))
+    with pytest.raises(ValueError, match="precision must be one of"):
+        policy.set_inference_precision("bf16")

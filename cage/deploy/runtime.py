@@ -27,7 +27,14 @@ from typing import Any
 
 import numpy as np
 
-from cage.constants import ENSEMBLE_HORIZON, ENSEMBLE_K, INFERENCE_INTERVAL, READY_POSE, READY_WIDTH
+from cage.constants import (
+    ENSEMBLE_HORIZON,
+    ENSEMBLE_K,
+    INFERENCE_INTERVAL,
+    READY_POSE,
+    READY_WIDTH,
+    InferencePrecision,
+)
 from cage.deploy.hardware import Camera, Gripper, Robot, observe
 from cage.evaluation.control import ObservationHistory, PostProcess
 from cage.evaluation.ensemble import TemporalEnsemble, check_schedule
@@ -112,6 +119,8 @@ class InferenceProcess:
         start_timeout_s: how long loading the policy may take.
         compile_denoiser: run the denoiser compiled (`DiffusionPolicy.compile_denoiser`: CUDA graphs on a
             GPU), compiled while the policy loads (`warm_up`: within ``start_timeout_s``).
+        precision: float32 ("32-true") or bf16 autocast ("bf16-mixed": native on GPUs from Ampere on and
+            CPUs with AVX-512 BF16 or AMX; `DiffusionPolicy.set_inference_precision`).
     """
 
     def __init__(
@@ -121,6 +130,7 @@ class InferenceProcess:
         threads: int = 1,
         start_timeout_s: float = 300.0,
         compile_denoiser: bool = False,
+        precision: InferencePrecision = "32-true",
     ):
         import torch.multiprocessing as mp
 
@@ -128,7 +138,15 @@ class InferenceProcess:
         self.requests, self.results = context.Queue(maxsize=1), context.Queue()
         self.process = context.Process(
             target=_serve,
-            args=(str(policy_folder), device, threads, compile_denoiser, self.requests, self.results),
+            args=(
+                str(policy_folder),
+                device,
+                threads,
+                compile_denoiser,
+                precision,
+                self.requests,
+                self.results,
+            ),  # fmt: skip
             daemon=True,
         )
         self.process.start()
@@ -181,7 +199,13 @@ class InferenceProcess:
 
 
 def _serve(
-    folder: str, device: str, threads: int, compile_denoiser: bool, requests: Any, results: Any
+    folder: str,
+    device: str,
+    threads: int,
+    compile_denoiser: bool,
+    precision: InferencePrecision,
+    requests: Any,
+    results: Any,
 ) -> None:
     """The inference process: load the policy, then answer requests until a None arrives."""
     import torch
@@ -191,6 +215,7 @@ def _serve(
         from cage.policies import DiffusionPolicy
 
         policy = DiffusionPolicy.from_pretrained(folder, map_location=device).eval()
+        policy.set_inference_precision(precision)
         if compile_denoiser:
             policy.compile_denoiser()
             warm_up(policy)

@@ -7,6 +7,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
+from cage.constants import InferencePrecision
 from cage.deploy.hardware import SimRig
 from cage.deploy.runtime import DeployConfig, InferenceProcess, run_loop
 from cage.utils import write_atomic
@@ -20,6 +21,7 @@ def deploy_sim(
     device: str = "cpu",
     threads: int = 1,
     compile_denoiser: bool = False,
+    precision: InferencePrecision = "32-true",
     max_steps: int | None = None,
     out: str = "outputs/deploy",
     config: DeployConfig | None = None,
@@ -35,6 +37,8 @@ def deploy_sim(
         threads: torch threads of the inference process.
         compile_denoiser: compile the denoiser in the inference process before the loop starts (CUDA graphs
             on a GPU).
+        precision: float32 ("32-true") or bf16 autocast ("bf16-mixed": native on GPUs from Ampere on and
+            CPUs with AVX-512 BF16 or AMX; `DiffusionPolicy.set_inference_precision`).
         max_steps: ticks before the session ends (default: the task's).
         out: folder of ``deploy_log.json``.
         config: the loop's settings (rate, prediction interval, deadline, ensemble, ready pose).
@@ -61,7 +65,9 @@ def deploy_sim(
     size = recorded_image_size(manifest, meta.cameras) or meta.resize_size
     rig = SimRig(task, level, size, seed, jpeg_quality=(manifest or {}).get("jpeg_quality"))
     try:
-        inference = InferenceProcess(folder, device, threads, compile_denoiser=compile_denoiser)
+        inference = InferenceProcess(
+            folder, device, threads, compile_denoiser=compile_denoiser, precision=precision
+        )
         try:
             cameras = {name: rig.cameras[name] for name in meta.cameras}
             log = run_loop(rig.robot, rig.gripper, cameras, inference, meta.obs_horizon, config, postprocess,
@@ -72,7 +78,10 @@ def deploy_sim(
     finally:
         rig.close()
     path = Path(out) / "deploy_log.json"
-    document = {"task": task, "level": level, "seed": seed, "stages": stages, **log.to_json(config)}
+    document = {
+        "task": task, "level": level, "seed": seed, "precision": precision, "stages": stages,
+        **log.to_json(config),
+    }  # fmt: skip
     path.parent.mkdir(parents=True, exist_ok=True)
     write_atomic(path, json.dumps(document, indent=2).encode())
     return {**document, "log_file": str(path)}

@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from cage.constants import ENSEMBLE_HORIZON, INFERENCE_INTERVAL
+from cage.constants import ENSEMBLE_HORIZON, INFERENCE_INTERVAL, InferencePrecision
 from cage.evaluation.artifacts import level_video, write_report
 from cage.evaluation.control import Policy, PostProcess
 from cage.evaluation.positions import check_positions, load_positions, positions_document
@@ -56,6 +56,7 @@ def evaluate(
     image_size: int | None = None,
     batch_size: int | None = None,
     positions: str | Path | None = None,
+    precision: InferencePrecision = "32-true",
 ) -> dict[str, Any]:
     """Closed-loop evaluation of an exported policy in the simulator, level by level.
 
@@ -80,6 +81,8 @@ def evaluate(
         positions: a positions file whose first ``trials`` layouts replace the seeded evaluation
             positions: ``cage data positions`` writes the starts of a shard set's demonstrations
             (did the policy learn its own training data?); any report's ``positions.json`` also works.
+        precision: float32 ("32-true") or bf16 autocast ("bf16-mixed": native on GPUs from Ampere on and
+            CPUs with AVX-512 BF16 or AMX; `DiffusionPolicy.set_inference_precision`).
 
     Returns:
         The ``results.json`` document.
@@ -94,6 +97,7 @@ def evaluate(
     from cage.policies import DiffusionPolicy
 
     policy = DiffusionPolicy.from_pretrained(policy_folder, map_location=device)
+    policy.set_inference_precision(precision)
     out = Path(out) if out is not None else Path("outputs") / "evaluation" / Path(policy_folder).name / task
     return setup.run(
         policy, out, trials, seed, video, batch_size, image_size, device,
@@ -186,7 +190,8 @@ class _SimSetup:
             video=video, batch_size=batch_size, positions=self.layouts,
             settings={
                 "levels_file": self.levels_file, "image_size": size, "jpeg_quality": quality,
-                "device": device, "out": str(out), "positions_file": self.positions_file,
+                "device": device, "precision": getattr(policy, "inference_precision", "32-true"),
+                "out": str(out), "positions_file": self.positions_file,
             },
             policy_info=policy_info,
         )  # fmt: skip

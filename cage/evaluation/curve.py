@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from cage import tracking
-from cage.constants import ENSEMBLE_HORIZON, INFERENCE_INTERVAL
+from cage.constants import ENSEMBLE_HORIZON, INFERENCE_INTERVAL, InferencePrecision
 from cage.evaluation.closed_loop import evaluate
 from cage.evaluation.plots import plot_curve
 from cage.utils import write_atomic
@@ -63,6 +63,7 @@ def learning_curve(
     inference_interval: int = INFERENCE_INTERVAL,
     ensemble_horizon: int = ENSEMBLE_HORIZON,
     track: bool = True,
+    precision: InferencePrecision = "32-true",
 ) -> dict[str, Any]:
     """Evaluate every kept checkpoint of a run at one level; write the curve.
 
@@ -79,6 +80,7 @@ def learning_curve(
         inference_interval: control steps between two predictions (official: 4), as `evaluate`'s.
         ensemble_horizon: leading steps of each chunk in the temporal ensemble, as `evaluate`'s.
         track: log each evaluation and the figure on the run (when it was tracked).
+        precision: "32-true" or "bf16-mixed", as `evaluate`'s.
 
     Returns:
         The ``curve.json`` document.
@@ -103,7 +105,7 @@ def learning_curve(
         results = evaluate(
             folder, task, levels=levels, level_names=[level], trials=trials,
             out=out / f"step-{step}", seed=seed, video=False, device=device, max_steps=max_steps,
-            inference_interval=inference_interval, ensemble_horizon=ensemble_horizon,
+            inference_interval=inference_interval, ensemble_horizon=ensemble_horizon, precision=precision,
         )  # fmt: skip
         reference = tracking.read_run_reference(folder) if track else None
         if reference is not None:

@@ -10,8 +10,9 @@ A subclass says what it observes (`data_spec`), how it encodes observations and 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from contextlib import nullcontext
 from pathlib import Path
-from typing import Any
+from typing import Any, get_args
 
 import lightning.pytorch as pl
 import torch
@@ -22,6 +23,7 @@ from torch import nn
 from torchmetrics import MeanMetric
 
 from cage import constants as K
+from cage.constants import InferencePrecision
 from cage.data.actions import ActionCodec, Representation, change_frame, invert_pose, pose10_to_matrix
 from cage.data.augment import FrameResize
 from cage.data.observation import camera_extrinsics, observation_batch
@@ -106,6 +108,7 @@ class DiffusionPolicy(pl.LightningModule):
         self.data_manifest: dict[str, Any] | None = None
         self.token_cache: FrameTokenCache | None = None  # set by `prepare_for_inference`
         self.compiled_denoiser: CompiledDenoiser | None = None  # set by `compile_denoiser`
+        self.inference_precision: InferencePrecision = "32-true"  # set by `set_inference_precision`
         # Means over every validation / test sample of all ranks (torchmetrics syncs them under DDP); their
         # states are not persistent, so weights and checkpoints are unchanged.
         self.val_errors = nn.ModuleDict({name: MeanMetric() for name in ACTION_ERRORS})
@@ -172,6 +175,14 @@ class DiffusionPolicy(pl.LightningModule):
         if mode is None and self.device.type == "cuda":
             mode = "reduce-overhead"
         self.compiled_denoiser = CompiledDenoiser(self.predict_noise, type(self).__name__, mode, backend)
+
+    def set_inference_precision(self, precision: InferencePrecision) -> None:
+        """Predict in float32 ("32-true") or under bf16 autocast ("bf16-mixed": native on GPUs from Ampere on
+        and on CPUs with AVX-512 BF16 or AMX, emulated and slower on others). Inputs and the returned poses
+        stay float32; the frame-token cache keeps tokens apart by precision."""
+        if precision not in get_args(InferencePrecision):
+            raise ValueError(f"precision must be one of {get_args(InferencePrecision)}, got {precision!r}")
+        self.inference_precision = precision
 
     def reset(self) -> None:
         """Forget the frames of earlier predictions (at the start of an episode)."""
@@ -279,7 +290,10 @@ class DiffusionPolicy(pl.LightningModule):
             batch[K.PROPRIO] = self.action_codec.encode(proprio, reference)
         elif spec.proprio or self.action_codec.is_relative:
             raise KeyError("predict_action: observation lacks 'proprio' (the TCP poses this policy needs)")
-        actions = self.action_codec.decode(self.sample_actions(batch, noise=noise).float(), reference)
+        bf16 = self.inference_precision == "bf16-mixed"  # else as the caller runs it (their autocast too)
+        with torch.autocast(self.device.type, dtype=torch.bfloat16) if bf16 else nullcontext():
+            sampled = self.sample_actions(batch, noise=noise)
+        actions = self.action_codec.decode(sampled.float(), reference)
         return actions if camera_to_base is None else change_frame(camera_to_base, actions)
 
     def _camera_to_base(self, source: dict[str, Any]) -> torch.Tensor | None:

@@ -146,7 +146,7 @@ class InferenceProcess:
                 precision,
                 self.requests,
                 self.results,
-            ),  # fmt: skip
+            ),
             daemon=True,
         )
         self.process.start()

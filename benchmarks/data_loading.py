@@ -182,7 +182,7 @@ def main(argv: list[str] | None = None) -> None:
             for name, one_pass in passes.items():
                 rounds[name].append(one_pass())
         augmentation_ms = augmentation_ms_per_batch(datamodules["device"], args.device, args.batches)
-    rates = {name: statistics.median(rates) for name, rates in rounds.items()}
+    rates = {name: statistics.median(values) for name, values in rounds.items()}
     in_loader, on_device, per_window, raw = rates.values()
     ratios = {
         "DemoDataModule (device augmentation) / per-window": on_device / per_window,

@@ -206,7 +206,8 @@ def measure(
     rows = settings(policies)
     results: dict[str, dict[str, list[float]]] = {name: {} for name in rows}
     for precision in precisions:
-        autocast = torch.autocast(device.type, dtype=torch.bfloat16) if precision == "bf16" else nullcontext()
+        for policy, _ in rows.values():  # what `cage evaluate / deploy --precision` run
+            policy.set_inference_precision("bf16-mixed" if precision == "bf16" else "32-true")
         for interval in INTERVALS:
             key = f"{precision}, N={interval}"
             streams = {name: observations(policy, interval, seed=0) for name, (policy, _) in rows.items()}
@@ -219,7 +220,7 @@ def measure(
             for round_ in range(warm + repeats):
                 for name, (policy, official) in rows.items():
                     obs = next(streams[name])
-                    with autocast, official_way(policy) if official else nullcontext():
+                    with official_way(policy) if official else nullcontext():
                         seconds = timed(lambda p=policy, o=obs: p.predict_action(o), device)
                     if round_ >= warm:
                         results[name].setdefault(key, []).append(seconds)

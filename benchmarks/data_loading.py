@@ -44,6 +44,8 @@ from cage.data.spec import DataSpec
 from cage.data.stream import WindowStream
 from cage.data.windows import DecodedEpisode
 
+from machine import RunConditions, describe
+
 SPEC = DataSpec(
     cameras=("fixed", "in_hand"), obs_horizon=4, action_horizon=20, image_size=224, resize_size=256
 )
@@ -178,10 +180,12 @@ def main(argv: list[str] | None = None) -> None:
         # Each round times every loader once, in turn, so that a change of the machine's speed (a shared
         # machine's varies by 1.5x within minutes) reaches all alike; the table reports medians.
         rounds: dict[str, list[float]] = {name: [] for name in passes}
+        conditions = RunConditions()
         for _ in range(args.rounds):
             for name, one_pass in passes.items():
                 rounds[name].append(one_pass())
         augmentation_ms = augmentation_ms_per_batch(datamodules["device"], args.device, args.batches)
+        machine = conditions.record()
     rates = {name: statistics.median(values) for name, values in rounds.items()}
     in_loader, on_device, per_window, raw = rates.values()
     ratios = {
@@ -192,7 +196,7 @@ def main(argv: list[str] | None = None) -> None:
     lines = [
         f"Data loading, samples/s in one process ({args.threads} torch thread), T_o 4, 2 cameras, "
         f"{args.image_size} px JPEG frames -> 256 -> 224 crops, colour jitter, batch {args.batch_size}; "
-        f"median of {args.rounds} passes each.",
+        f"median of {args.rounds} passes each; {machine['cpu']}, {describe(machine)}.",
         "",
         "| loader | samples/s |",
         "|---|---:|",
@@ -213,6 +217,7 @@ def main(argv: list[str] | None = None) -> None:
         "samples_per_s_by_round": rounds,
         "ratios": ratios,
         "device_augmentation_ms_per_batch": augmentation_ms,
+        "machine": machine,
     }
     (args.out / "data_loading.json").write_text(json.dumps(record, indent=2))
     print(table)

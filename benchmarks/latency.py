@@ -15,8 +15,11 @@ timed after the first call (from the second call on, min(N, T_o) frames per came
 
 The policies are built at their paper configurations with random weights (timing does not depend on
 them). Each round times every setting once, in turn, so that a load change on a shared machine affects all
-alike; the table reports medians. In fp32 and under bf16 autocast on a GPU; in fp32 on a CPU unless
-asked (``--precision``).
+alike; the table reports medians, the ratios also of the calls' CPU time on a CPU (a virtual machine's
+host can take half of its CPU time for a while: wall seconds count that, a guest's CPU time does not), and
+where a call's time goes (encoder, the rest of the observation encoding, the denoiser's calls, the rest).
+In fp32 and under bf16 autocast on a GPU and on a CPU that computes in bf16 (AVX-512 BF16, AMX); in fp32
+alone on other CPUs unless asked (``--precision``).
 
     python benchmarks/latency.py [--repeats 3] [--threads N] [--device cpu] [--out benchmarks/results]
     python benchmarks/latency.py --smoke    # tiny policies, seconds (CI: the script keeps working)
@@ -34,7 +37,6 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import argparse  # noqa: E402
 import copy  # noqa: E402
 import json  # noqa: E402
-import platform  # noqa: E402
 import statistics  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
@@ -51,6 +53,8 @@ from cage import constants as K  # noqa: E402
 from cage.data.actions import matrix_to_pose10  # noqa: E402
 from cage.policies import CAGE, DP, DiffusionPolicy, RISELite  # noqa: E402
 
+from machine import RunConditions, cpu_has_native_bf16, cpu_name, describe  # noqa: E402
+
 HEIGHT, WIDTH = 480, 640  # raw camera frames, as a RealSense D415 at 640 x 480
 PAPER_MS = {"CAGE": 280, "DP": 100, "RISE-lite": 130}  # RTX 3090, 16 denoising steps, a prediction every 4
 INTERVALS = (4, 1)
@@ -64,13 +68,6 @@ def look_at(position: list[float], target: list[float]) -> list[list[float]]:
     pose = np.eye(4)
     pose[:3, :3], pose[:3, 3] = np.stack([x, np.cross(z, x), z], axis=1), position_
     return pose.tolist()
-
-
-def cpu_name() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines() if Path("/proc/cpuinfo").exists() else []:
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return platform.processor() or platform.machine()
 
 
 def build_policies(smoke: bool) -> dict[str, DiffusionPolicy]:
@@ -172,15 +169,65 @@ def official_way(policy: DiffusionPolicy) -> Iterator[None]:
         del policy.image_tokens, policy.fix_condition
 
 
-def timed(fn: Callable[[], object], device: torch.device) -> float:
-    """Seconds one call of ``fn`` takes (device work included)."""
+def timed(fn: Callable[[], object], device: torch.device) -> tuple[float, float]:
+    """Seconds one call of ``fn`` takes (device work included), and the CPU seconds of this process's
+    threads in it: a guest's CPU time leaves out what the hypervisor takes, its wall time does not."""
     if device.type == "cuda":
         torch.cuda.synchronize(device)
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     fn()
     if device.type == "cuda":
         torch.cuda.synchronize(device)
-    return time.perf_counter() - start
+    return time.perf_counter() - start, time.process_time() - cpu_start
+
+
+PHASES = {  # phase -> the policy's attribute whose calls it times
+    "encoder": "image_tokens",
+    "observation encoding": "encode_observations",
+    "denoiser": "predict_noise",
+}
+
+
+@contextmanager
+def phase_timer(policy: DiffusionPolicy, device: torch.device) -> Iterator[dict[str, float]]:
+    """Seconds spent, while inside, in the image encoder (token cache included), in the whole observation
+    encoding (the encoder, then e.g. CAGE's perceiver) and in the denoiser's calls (all DDIM steps); filled
+    in on leaving. On a GPU from CUDA events, so that the calls timed stay unsynchronized."""
+    spent = dict.fromkeys(PHASES, 0.0)
+    events: list[tuple[str, torch.cuda.Event, torch.cuda.Event]] = []
+    attributes = dict(PHASES, denoiser="compiled_denoiser" if policy.compiled_denoiser else "predict_noise")
+    own = {a: policy.__dict__[a] for a in attributes.values() if a in policy.__dict__}  # official_way's
+
+    def timing(phase: str, fn: Callable) -> Callable:
+        def timed_call(*args: object, **kwargs: object) -> object:
+            if device.type == "cuda":
+                begin, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+                begin.record()
+                out = fn(*args, **kwargs)
+                end.record()
+                events.append((phase, begin, end))
+                return out
+            start = time.perf_counter()
+            out = fn(*args, **kwargs)
+            spent[phase] += time.perf_counter() - start
+            return out
+
+        return timed_call
+
+    for phase, attribute in attributes.items():
+        setattr(policy, attribute, timing(phase, getattr(policy, attribute)))
+    try:
+        yield spent
+    finally:
+        for attribute in attributes.values():
+            if attribute in own:
+                setattr(policy, attribute, own[attribute])
+            else:
+                delattr(policy, attribute)
+        if events:
+            torch.cuda.synchronize(device)
+            for phase, begin, end in events:
+                spent[phase] += begin.elapsed_time(end) / 1000
 
 
 def settings(policies: dict[str, DiffusionPolicy]) -> dict[str, tuple[DiffusionPolicy, bool]]:
@@ -201,10 +248,11 @@ def settings(policies: dict[str, DiffusionPolicy]) -> dict[str, tuple[DiffusionP
 
 def measure(
     policies: dict[str, DiffusionPolicy], device: torch.device, repeats: int, precisions: list[str]
-) -> dict[str, dict[str, list[float]]]:
-    """Seconds of each timed call per setting, precision and interval, once each history is full."""
+) -> dict[str, dict[str, list[dict[str, float]]]]:
+    """Setting -> precision and interval -> each timed call, once each history is full: its seconds
+    (``wall``), its CPU seconds (``cpu``) and its phases' seconds (`phase_timer`)."""
     rows = settings(policies)
-    results: dict[str, dict[str, list[float]]] = {name: {} for name in rows}
+    calls: dict[str, dict[str, list[dict[str, float]]]] = {name: {} for name in rows}
     for precision in precisions:
         for policy, _ in rows.values():  # what `cage evaluate / deploy --precision` run
             policy.set_inference_precision("bf16-mixed" if precision == "bf16" else "32-true")
@@ -220,52 +268,115 @@ def measure(
             for round_ in range(warm + repeats):
                 for name, (policy, official) in rows.items():
                     obs = next(streams[name])
-                    with official_way(policy) if official else nullcontext():
-                        seconds = timed(lambda p=policy, o=obs: p.predict_action(o), device)
+                    with (
+                        official_way(policy) if official else nullcontext(),
+                        phase_timer(policy, device) as spent,
+                    ):
+                        wall, cpu = timed(lambda p=policy, o=obs: p.predict_action(o), device)
                     if round_ >= warm:
-                        results[name].setdefault(key, []).append(seconds)
-                    print(f"  {name:<22} {key} call {round_}: {seconds * 1000:8.0f} ms", flush=True)
-    return results
+                        calls[name].setdefault(key, []).append({"wall": wall, "cpu": cpu, **spent})
+                    print(
+                        f"  {name:<22} {key} call {round_}: {wall * 1000:8.0f} ms, CPU {cpu:6.1f} s",
+                        flush=True,
+                    )
+    return calls
 
 
-def report(samples: dict[str, dict[str, list[float]]], meta: dict) -> tuple[str, dict]:
-    """The markdown table (medians, ratios) and the JSON record (every sample)."""
-    medians = {name: {k: statistics.median(t) for k, t in by.items()} for name, by in samples.items()}
-    keys = list(medians["CAGE, official way"])
-    load = meta["load_average_1min"]
+Calls = dict[str, dict[str, list[dict[str, float]]]]  # setting -> "fp32, N=4" -> one dict per timed call
+
+
+def parts(call: dict[str, float]) -> dict[str, float]:
+    """A call's seconds in: the encoder, the rest of the observation encoding (CAGE's perceiver, DP's
+    projection), the denoiser's calls, and everything else (preprocessing the raw frames, the condition's
+    keys and values, DDIM's updates, decoding the actions)."""
+    return {
+        "encoder": call["encoder"],
+        "rest of the observation encoding": call["observation encoding"] - call["encoder"],
+        "denoiser": call["denoiser"],
+        "the rest": call["wall"] - call["observation encoding"] - call["denoiser"],
+    }
+
+
+def medians(calls: Calls, of: Callable[[dict[str, float]], float]) -> dict[str, dict[str, float]]:
+    return {
+        name: {k: statistics.median(map(of, c)) for k, c in by_key.items()} for name, by_key in calls.items()
+    }
+
+
+def ratios(seconds: dict[str, dict[str, float]]) -> dict[str, dict[str, float]]:
+    pairs = {
+        "CAGE ours / official way": ("CAGE, ours", "CAGE, official way"),
+        "CAGE ours, one base / official way": ("CAGE, ours, one base", "CAGE, official way"),
+        "CAGE / DP (ours)": ("CAGE, ours", "DP, ours"),
+        "CAGE / DP (official way)": ("CAGE, official way", "DP, official way"),
+    }
+    for name in ("CAGE", "DP"):
+        if f"{name}, ours, compiled denoiser" in seconds:
+            pairs[f"{name} ours, compiled denoiser / ours"] = (
+                f"{name}, ours, compiled denoiser",
+                f"{name}, ours",
+            )
+    return {
+        ratio: {k: seconds[top][k] / seconds[bottom][k] for k in seconds[bottom]}
+        for ratio, (top, bottom) in pairs.items()
+    }
+
+
+def report(calls: Calls, meta: dict) -> tuple[str, dict]:
+    """The markdown tables (medians, ratios, phases) and the JSON record (every call)."""
+    wall, cpu = medians(calls, lambda c: c["wall"]), medians(calls, lambda c: c["cpu"])
+    by_phase = {
+        name: {k: {part: statistics.median(parts(c)[part] for c in cs) for part in parts(cs[0])}
+               for k, cs in by_key.items()}
+        for name, by_key in calls.items()
+    }  # fmt: skip
+    keys = list(wall["CAGE, official way"])
+    header, rule = "| {} | " + " | ".join(keys) + " |", "|---|" + "---:|" * len(keys)
+
+    def ratio_rows(by_ratio: dict[str, dict[str, float]]) -> list[str]:
+        return [
+            f"| {name} | " + " | ".join(f"{v[k]:.2f}" for k in keys) + " |" for name, v in by_ratio.items()
+        ]
+
     rows = [
         f"Inference latency per prediction (`predict_action`, batch 1, {meta['steps']} DDIM steps, a "
         f"prediction every N control steps), {meta['device']}, {meta['threads']} threads, median of "
-        f"{meta['repeats']}, load average {load['before']:.1f} -> {load['after']:.1f}.",
+        f"{meta['repeats']}; {describe(meta['machine'])}.",
         "",
-        "| setting | " + " | ".join(f"{k} ms" for k in keys) + " |",
-        "|---|" + "---:|" * len(keys),
+        header.format("setting, ms"),
+        rule,
+        *(f"| {name} | " + " | ".join(f"{v[k] * 1000:.0f}" for k in keys) + " |" for name, v in wall.items()),
+        "",
+        header.format("ratio of seconds"),
+        rule,
+        *ratio_rows(ratios(wall)),
     ]
-    for name, by_key in medians.items():
-        rows.append(f"| {name} | " + " | ".join(f"{by_key[k] * 1000:.0f}" for k in keys) + " |")
-    ratios = {
-        "CAGE ours / official way": {
-            k: medians["CAGE, ours"][k] / medians["CAGE, official way"][k] for k in keys
-        },
-        "CAGE ours, one base / official way": {
-            k: medians["CAGE, ours, one base"][k] / medians["CAGE, official way"][k] for k in keys
-        },
-        "CAGE / DP (ours)": {k: medians["CAGE, ours"][k] / medians["DP, ours"][k] for k in keys},
-        "CAGE / DP (official way)": {
-            k: medians["CAGE, official way"][k] / medians["DP, official way"][k] for k in keys
-        },
-    }
-    for name in ("CAGE", "DP"):
-        if f"{name}, ours, compiled denoiser" in medians:
-            ratios[f"{name} ours, compiled denoiser / ours"] = {
-                k: medians[f"{name}, ours, compiled denoiser"][k] / medians[f"{name}, ours"][k] for k in keys
-            }
-    rows += ["", "| ratio | " + " | ".join(keys) + " |", "|---|" + "---:|" * len(keys)]
-    for name, by_key in ratios.items():
-        rows.append(f"| {name} | " + " | ".join(f"{by_key[k]:.2f}" for k in keys) + " |")
+    if meta["device_type"] == "cpu":
+        rows += [
+            "",
+            "The same ratios of the calls' CPU time (all threads), which leaves out what the host takes:",
+            "",
+            header.format("ratio of CPU time"),
+            rule,
+            *ratio_rows(ratios(cpu)),
+        ]
+    rows += ["", "Where a call's time goes (medians, ms: encoder / rest of the observation encoding / "
+             "denoiser, all DDIM steps / the rest):", "", header.format("setting"), rule]  # fmt: skip
+    for name in ("CAGE, official way", "CAGE, ours", "DP, ours"):
+        cells = [" / ".join(f"{v * 1000:.0f}" for v in by_phase[name][k].values()) for k in keys]
+        rows.append(f"| {name} | " + " | ".join(cells) + " |")
     rows.append(f"\nPaper (RTX 3090, N = 4): CAGE {PAPER_MS['CAGE']} ms, DP {PAPER_MS['DP']} ms "
                 f"({PAPER_MS['CAGE'] / PAPER_MS['DP']:.1f}x), RISE {PAPER_MS['RISE-lite']} ms.")  # fmt: skip
-    record = {**meta, "seconds": medians, "samples_s": samples, "ratios": ratios, "paper_ms": PAPER_MS}
+    record = {
+        **meta,
+        "seconds": wall,
+        "cpu_seconds": cpu,
+        "ratios": ratios(wall),
+        "cpu_time_ratios": ratios(cpu),
+        "phases_s": by_phase,
+        "calls": calls,
+        "paper_ms": PAPER_MS,
+    }
     return "\n".join(rows) + "\n", record
 
 
@@ -280,8 +391,8 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument(
         "--precision", nargs="+", choices=("fp32", "bf16"), default=None,
-        help="default: fp32 and bf16 on a GPU; fp32 alone on a CPU (without AVX-512 BF16 / AMX, bf16 is "
-        "emulated there and times nothing a deployment would use)",
+        help="default: fp32 and bf16 on a GPU and on a CPU with AVX-512 BF16 or AMX; fp32 alone on other "
+        "CPUs (bf16 is emulated there and times nothing a deployment would use)",
     )  # fmt: skip
     parser.add_argument(
         "--compile_denoiser", action="store_true",
@@ -290,21 +401,23 @@ def main(argv: list[str] | None = None) -> None:
     )  # fmt: skip
     args = parser.parse_args(argv)
     device = torch.device(args.device)
-    precisions = args.precision or (["fp32", "bf16"] if device.type == "cuda" or args.smoke else ["fp32"])
+    native_bf16 = device.type == "cuda" or (device.type == "cpu" and cpu_has_native_bf16())
+    precisions = args.precision or (["fp32", "bf16"] if native_bf16 or args.smoke else ["fp32"])
     if args.threads:
         torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    load_before = os.getloadavg()
+    conditions = RunConditions()
     print("building CAGE (DINOv2-L), DP (ResNet-50 x 2) and RISE-lite at full size ...", flush=True)
     policies = {name: policy.to(device) for name, policy in build_policies(args.smoke).items()}
     if args.compile_denoiser:  # on the device already: the mode (CUDA graphs or not) follows it
         for name in ("CAGE", "DP"):
             policies[f"{name}, compiled denoiser"] = copy.deepcopy(policies[name])
             policies[f"{name}, compiled denoiser"].compile_denoiser()
-    samples = measure(policies, device, args.repeats, precisions)
+    calls = measure(policies, device, args.repeats, precisions)
     meta = {
         "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "device": torch.cuda.get_device_name(device) if device.type == "cuda" else cpu_name(),
+        "device_type": device.type,
         "threads": torch.get_num_threads(),
         "torch": torch.__version__,
         "repeats": args.repeats,
@@ -312,9 +425,9 @@ def main(argv: list[str] | None = None) -> None:
         "compile_denoiser": args.compile_denoiser,
         "steps": policies["DP"].num_inference_steps,
         "frames": [HEIGHT, WIDTH],
-        "load_average_1min": {"before": load_before[0], "after": os.getloadavg()[0]},  # other jobs' load
+        "machine": conditions.record(),  # the CPU's load and the host's share of it while this ran
     }
-    table, record = report(samples, meta)
+    table, record = report(calls, meta)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "latency.md").write_text(table)
     (args.out / "latency.json").write_text(json.dumps(record, indent=2))

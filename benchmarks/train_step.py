@@ -33,6 +33,8 @@ from cage import constants as K
 from cage.callbacks import DiffusionEMA
 from cage.policies import CAGE
 
+from machine import RunConditions, cpu_name, describe
+
 ROOT = Path(__file__).resolve().parents[1]
 DEMO_PRESET = (
     "experiments/transport.yaml",
@@ -134,6 +136,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     device = torch.device(args.device)
     policy = build(args.policy, args.gradient_checkpointing).to(device)
+    conditions = RunConditions()
     records = []
     for batch in args.batch:
         try:
@@ -145,15 +148,17 @@ def main(argv: list[str] | None = None) -> None:
             torch.cuda.empty_cache()
     meta = {
         "policy": args.policy,
-        "device": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
+        "device": torch.cuda.get_device_name(device) if device.type == "cuda" else cpu_name(),
         "threads": torch.get_num_threads(),
+        "machine": conditions.record(),
         "gradient_checkpointing": args.gradient_checkpointing,
         "parameters_m": sum(p.numel() for p in policy.parameters()) / 1e6,
         "trainable_m": sum(p.numel() for p in policy.parameters() if p.requires_grad) / 1e6,
     }
     lines = [f"Training step, {args.policy} CAGE ({meta['trainable_m']:.1f} M trainable of "
              f"{meta['parameters_m']:.1f} M), {meta['device']}, {meta['threads']} threads, "
-             f"gradient checkpointing {'on' if args.gradient_checkpointing else 'off'}.", "",
+             f"gradient checkpointing {'on' if args.gradient_checkpointing else 'off'}; "
+             f"{describe(meta['machine'])}.", "",
              "| batch | precision | step s | samples/s | weights GB | EMA GB | AdamW GB | peak GB |",
              "|---:|---|---:|---:|---:|---:|---:|---:|"]  # fmt: skip
     for r in records:

@@ -8,12 +8,14 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 
 
 def run_script(name: str, argv: list[str], monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(sys, "argv", [name, *argv])
+    monkeypatch.syspath_prepend(str(BENCHMARKS))  # as `python benchmarks/<name>` has it: their helpers
     runpy.run_path(str(BENCHMARKS / name), run_name="__main__")
 
 
@@ -25,6 +27,30 @@ def test_latency_compares_the_official_way_with_ours_at_both_intervals(tmp_path,
     assert set(record["ratios"]) >= {"CAGE ours / official way", "CAGE / DP (ours)"}
     assert all(v > 0 for by in record["seconds"].values() for v in by.values())
     assert "| CAGE, ours |" in (tmp_path / "latency.md").read_text()
+    assert set(record["cpu_time_ratios"]) == set(record["ratios"])
+    # The phases are parts of the call: each is timed, none counted twice ("the rest" is what is left).
+    for setting in ("CAGE, official way", "CAGE, ours", "DP, ours"):
+        for parts in record["phases_s"][setting].values():
+            assert parts["encoder"] > 0 and parts["denoiser"] > 0
+            assert parts["rest of the observation encoding"] >= 0 and parts["the rest"] >= 0
+    steal = record["machine"]["cpu_steal"]
+    assert steal is None or 0 <= steal <= 1
+
+
+def test_the_phase_timer_leaves_the_policy_as_it_found_it(monkeypatch) -> None:
+    monkeypatch.syspath_prepend(str(BENCHMARKS))
+    latency = runpy.run_path(str(BENCHMARKS / "latency.py"))
+    policy = latency["build_policies"](smoke=True)["CAGE"]
+    obs = next(latency["observations"](policy, 1, seed=0))
+    cpu = torch.device("cpu")
+    with latency["official_way"](policy):
+        official = dict(policy.__dict__)
+        with latency["phase_timer"](policy, cpu) as spent:
+            policy.predict_action(obs)
+        assert policy.__dict__ == official  # official_way's own encoder call is back in place
+    assert spent["encoder"] > 0 and spent["denoiser"] > 0
+    assert spent["observation encoding"] >= spent["encoder"]
+    assert not {"image_tokens", "encode_observations", "predict_noise"} & set(policy.__dict__)
 
 
 def test_train_step_reports_time_and_what_the_average_holds(tmp_path, monkeypatch) -> None:

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import copy
 import warnings
+from contextlib import nullcontext
+from types import SimpleNamespace
 
 import pytest
 import torch
@@ -212,3 +214,40 @@ def test_bf16_predictions_run_the_networks_in_bf16_near_the_float32_actions() ->
     assert torch.allclose(bf16, fp32, atol=0.1 * float(fp32.abs().max()))
     with pytest.raises(ValueError, match="precision must be one of"):
         policy.set_inference_precision("bf16")
+
+
+@pytest.mark.parametrize("merge_lora", [True, False])
+def test_bf16_predictions_from_bf16_weight_copies_are_autocasts_bit_for_bit(merge_lora: bool) -> None:
+    torch.manual_seed(0)
+    policy = tiny_cage(obs_horizon=2).eval()
+    policy.prepare_for_inference(merge_lora=merge_lora)  # unmerged: peft's LoRA layers on one base
+    obs = next(sliding_windows(policy, 1, 1))
+    noise = torch.randn(2, policy.action_horizon, 10)
+
+    def autocast_alone() -> torch.Tensor:  # bf16-mixed without the copies: autocast casts each weight
+        policy.set_inference_precision("bf16-mixed")
+        policy.bf16_weights = SimpleNamespace(swapped_in=nullcontext)
+        policy.token_cache.clear()
+        return policy.predict_action(obs, noise=noise)
+
+    expected = autocast_alone()
+    weights = {name: p.detach().clone() for name, p in policy.named_parameters()}
+    policy.set_inference_precision("bf16-mixed")
+    policy.token_cache.clear()
+    assert torch.equal(policy.predict_action(obs, noise=noise), expected)
+    copies = policy.bf16_weights
+    assert copies.nbytes > 0
+    # Outside a prediction the policy holds its float32 weights, unchanged.
+    assert all(p.dtype == torch.float32 and torch.equal(p, weights[n]) for n, p in policy.named_parameters())
+
+    # Weights changed after the copies were made (a reload) are copied again, not served stale.
+    with torch.no_grad():
+        policy.noise_predictor.conv_in.weight.mul_(-1.0)
+    changed = autocast_alone()
+    assert not torch.equal(changed, expected)
+    policy.set_inference_precision("bf16-mixed")
+    policy.bf16_weights = copies  # the copies made from the weights before the change
+    policy.token_cache.clear()
+    assert torch.equal(policy.predict_action(obs, noise=noise), changed)
+    policy.set_inference_precision("32-true")
+    assert policy.bf16_weights is None  # the copies are freed

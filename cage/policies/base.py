@@ -10,7 +10,6 @@ A subclass says what it observes (`data_spec`), how it encodes observations and 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from contextlib import nullcontext
 from pathlib import Path
 from typing import Any, get_args
 
@@ -28,6 +27,7 @@ from cage.data.actions import ActionCodec, Representation, change_frame, invert_
 from cage.data.augment import FrameResize
 from cage.data.observation import camera_extrinsics, observation_batch
 from cage.data.spec import DataSpec
+from cage.policies.bf16_weights import Bf16Weights
 from cage.policies.compiled import CompiledDenoiser
 from cage.policies.folder import jsonable_config, load_policy, per_axis_reach, save_policy
 from cage.policies.frame_cache import FrameTokenCache
@@ -109,6 +109,7 @@ class DiffusionPolicy(pl.LightningModule):
         self.token_cache: FrameTokenCache | None = None  # set by `prepare_for_inference`
         self.compiled_denoiser: CompiledDenoiser | None = None  # set by `compile_denoiser`
         self.inference_precision: InferencePrecision = "32-true"  # set by `set_inference_precision`
+        self.bf16_weights: Bf16Weights | None = None  # bf16-mixed predictions' weights
         # Means over every validation / test sample of all ranks (torchmetrics syncs them under DDP); their
         # states are not persistent, so weights and checkpoints are unchanged.
         self.val_errors = nn.ModuleDict({name: MeanMetric() for name in ACTION_ERRORS})
@@ -179,10 +180,13 @@ class DiffusionPolicy(pl.LightningModule):
     def set_inference_precision(self, precision: InferencePrecision) -> None:
         """Predict in float32 ("32-true") or under bf16 autocast ("bf16-mixed": native on GPUs from Ampere on
         and on CPUs with AVX-512 BF16 or AMX, emulated and slower on others). Inputs and the returned poses
-        stay float32; the frame-token cache keeps tokens apart by precision."""
+        stay float32; the frame-token cache keeps tokens apart by precision. In bf16 the Linear and
+        convolution weights run from bf16 copies made once (`Bf16Weights`: autocast's results, without
+        casting every weight at every prediction); "32-true" frees them."""
         if precision not in get_args(InferencePrecision):
             raise ValueError(f"precision must be one of {get_args(InferencePrecision)}, got {precision!r}")
         self.inference_precision = precision
+        self.bf16_weights = Bf16Weights(self) if precision == "bf16-mixed" else None
 
     def reset(self) -> None:
         """Forget the frames of earlier predictions (at the start of an episode)."""
@@ -290,8 +294,10 @@ class DiffusionPolicy(pl.LightningModule):
             batch[K.PROPRIO] = self.action_codec.encode(proprio, reference)
         elif spec.proprio or self.action_codec.is_relative:
             raise KeyError("predict_action: observation lacks 'proprio' (the TCP poses this policy needs)")
-        bf16 = self.inference_precision == "bf16-mixed"  # else as the caller runs it (their autocast too)
-        with torch.autocast(self.device.type, dtype=torch.bfloat16) if bf16 else nullcontext():
+        if self.bf16_weights is not None:  # else as the caller runs it (their autocast too)
+            with torch.autocast(self.device.type, dtype=torch.bfloat16), self.bf16_weights.swapped_in():
+                sampled = self.sample_actions(batch, noise=noise)
+        else:
             sampled = self.sample_actions(batch, noise=noise)
         actions = self.action_codec.decode(sampled.float(), reference)
         return actions if camera_to_base is None else change_frame(camera_to_base, actions)

@@ -11,7 +11,9 @@ timed after the first call (from the second call on, min(N, T_o) frames per came
 - "ours": `prepare_for_inference` as `cage evaluate` and `cage deploy` run it: the frame-token cache (only
   the min(N, T_o) new frames per camera are encoded, all in one call per camera), keys and values once per
   prediction; "ours, one base": LoRA unmerged, every camera's new frames in one call on one shared base;
-  "ours, compiled denoiser" (``--compile_denoiser``): also `compile_denoiser` (CUDA graphs on a GPU).
+  "ours, compiled denoiser" (``--compile_denoiser``): also `compile_denoiser` (CUDA graphs on a GPU);
+  "ours, bf16 by autocast alone" (bf16 only): without the bf16 weight copies (`Bf16Weights`), autocast
+  casting every weight at every prediction.
 
 The policies are built at their paper configurations with random weights (timing does not depend on
 them). Each round times every setting once, in turn, so that a load change on a shared machine affects all
@@ -44,6 +46,7 @@ from collections.abc import Callable, Iterator  # noqa: E402
 from contextlib import contextmanager, nullcontext  # noqa: E402
 from datetime import datetime, timezone  # noqa: E402
 from pathlib import Path  # noqa: E402
+from types import SimpleNamespace  # noqa: E402
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
@@ -70,8 +73,9 @@ def look_at(position: list[float], target: list[float]) -> list[list[float]]:
     return pose.tolist()
 
 
-def build_policies(smoke: bool) -> dict[str, DiffusionPolicy]:
-    """Every setting's policy, ready for inference (see the module docstring)."""
+def build_policies(smoke: bool, bf16: bool = True) -> dict[str, DiffusionPolicy]:
+    """Every setting's policy, ready for inference (see the module docstring); ``bf16``: with the bf16
+    rows' own."""
     if smoke:
         tiny = dict(image_size=28, resize_size=32, unet_down_dims=(16, 32), num_inference_steps=2)
         cage = CAGE(backbone="vits14", token_dim=32, perceiver_layers=1, perceiver_heads=2, unet_heads=2,
@@ -93,8 +97,9 @@ def build_policies(smoke: bool) -> dict[str, DiffusionPolicy]:
         cage, dp, rise = CAGE(backbone="vitl14"), DP(), RISELite()
     for policy in (cage, dp, rise):
         policy.eval()
-    shared = copy.deepcopy(cage)
-    policies = {"CAGE": cage, "CAGE, one base": shared, "DP": dp, "RISE-lite": rise}
+    policies = {"CAGE": cage, "CAGE, one base": copy.deepcopy(cage), "DP": dp, "RISE-lite": rise}
+    if bf16:
+        policies["CAGE, autocast alone"] = copy.deepcopy(cage)
     for name, policy in policies.items():
         if name == "CAGE, one base":
             policy.prepare_for_inference(merge_lora=False)
@@ -230,19 +235,22 @@ def phase_timer(policy: DiffusionPolicy, device: torch.device) -> Iterator[dict[
                 spent[phase] += begin.elapsed_time(end) / 1000
 
 
-def settings(policies: dict[str, DiffusionPolicy]) -> dict[str, tuple[DiffusionPolicy, bool]]:
-    """Row name -> (policy, run the official way)."""
+def settings(policies: dict[str, DiffusionPolicy]) -> dict[str, tuple[DiffusionPolicy, str]]:
+    """Row name -> (policy, way: "official", "ours" or "autocast alone": in bf16, autocast casting each
+    weight at each prediction, as before `Bf16Weights`; not run in fp32)."""
     rows = {
-        "CAGE, official way": (policies["CAGE"], True),
-        "CAGE, ours": (policies["CAGE"], False),
-        "CAGE, ours, one base": (policies["CAGE, one base"], False),
-        "DP, official way": (policies["DP"], True),
-        "DP, ours": (policies["DP"], False),
-        "RISE-lite": (policies["RISE-lite"], False),
+        "CAGE, official way": (policies["CAGE"], "official"),
+        "CAGE, ours": (policies["CAGE"], "ours"),
+        "CAGE, ours, one base": (policies["CAGE, one base"], "ours"),
+        "DP, official way": (policies["DP"], "official"),
+        "DP, ours": (policies["DP"], "ours"),
+        "RISE-lite": (policies["RISE-lite"], "ours"),
     }
+    if "CAGE, autocast alone" in policies:
+        rows["CAGE, ours, bf16 by autocast alone"] = (policies["CAGE, autocast alone"], "autocast alone")
     for name in ("CAGE", "DP"):
         if f"{name}, compiled denoiser" in policies:
-            rows[f"{name}, ours, compiled denoiser"] = (policies[f"{name}, compiled denoiser"], False)
+            rows[f"{name}, ours, compiled denoiser"] = (policies[f"{name}, compiled denoiser"], "ours")
     return rows
 
 
@@ -251,11 +259,15 @@ def measure(
 ) -> dict[str, dict[str, list[dict[str, float]]]]:
     """Setting -> precision and interval -> each timed call, once each history is full: its seconds
     (``wall``), its CPU seconds (``cpu``) and its phases' seconds (`phase_timer`)."""
-    rows = settings(policies)
-    calls: dict[str, dict[str, list[dict[str, float]]]] = {name: {} for name in rows}
+    calls: dict[str, dict[str, list[dict[str, float]]]] = {name: {} for name in settings(policies)}
     for precision in precisions:
-        for policy, _ in rows.values():  # what `cage evaluate / deploy --precision` run
+        rows = {
+            n: r for n, r in settings(policies).items() if precision == "bf16" or r[1] != "autocast alone"
+        }
+        for policy, way in rows.values():  # what `cage evaluate / deploy --precision` run
             policy.set_inference_precision("bf16-mixed" if precision == "bf16" else "32-true")
+            if way == "autocast alone":
+                policy.bf16_weights = SimpleNamespace(swapped_in=nullcontext)  # no copies
         for interval in INTERVALS:
             key = f"{precision}, N={interval}"
             streams = {name: observations(policy, interval, seed=0) for name, (policy, _) in rows.items()}
@@ -266,10 +278,10 @@ def measure(
             # min(N, T_o) new frames per camera, as in a rollout.
             warm = 3 if any("compiled" in name for name in rows) else 1
             for round_ in range(warm + repeats):
-                for name, (policy, official) in rows.items():
+                for name, (policy, way) in rows.items():
                     obs = next(streams[name])
                     with (
-                        official_way(policy) if official else nullcontext(),
+                        official_way(policy) if way == "official" else nullcontext(),
                         phase_timer(policy, device) as spent,
                     ):
                         wall, cpu = timed(lambda p=policy, o=obs: p.predict_action(o), device)
@@ -309,6 +321,7 @@ def ratios(seconds: dict[str, dict[str, float]]) -> dict[str, dict[str, float]]:
         "CAGE ours, one base / official way": ("CAGE, ours, one base", "CAGE, official way"),
         "CAGE / DP (ours)": ("CAGE, ours", "DP, ours"),
         "CAGE / DP (official way)": ("CAGE, official way", "DP, official way"),
+        "CAGE ours / ours, bf16 by autocast alone": ("CAGE, ours", "CAGE, ours, bf16 by autocast alone"),
     }
     for name in ("CAGE", "DP"):
         if f"{name}, ours, compiled denoiser" in seconds:
@@ -316,10 +329,12 @@ def ratios(seconds: dict[str, dict[str, float]]) -> dict[str, dict[str, float]]:
                 f"{name}, ours, compiled denoiser",
                 f"{name}, ours",
             )
-    return {
+    by_ratio = {
         ratio: {k: seconds[top][k] / seconds[bottom][k] for k in seconds[bottom]}
         for ratio, (top, bottom) in pairs.items()
+        if top in seconds and bottom in seconds
     }
+    return {ratio: by_key for ratio, by_key in by_ratio.items() if by_key}  # bf16 rows: none in fp32 alone
 
 
 def report(calls: Calls, meta: dict) -> tuple[str, dict]:
@@ -334,9 +349,8 @@ def report(calls: Calls, meta: dict) -> tuple[str, dict]:
     header, rule = "| {} | " + " | ".join(keys) + " |", "|---|" + "---:|" * len(keys)
 
     def ratio_rows(by_ratio: dict[str, dict[str, float]]) -> list[str]:
-        return [
-            f"| {name} | " + " | ".join(f"{v[k]:.2f}" for k in keys) + " |" for name, v in by_ratio.items()
-        ]
+        return [f"| {name} | " + " | ".join(f"{v[k]:.2f}" if k in v else "-" for k in keys) + " |"
+                for name, v in by_ratio.items()]  # fmt: skip
 
     rows = [
         f"Inference latency per prediction (`predict_action`, batch 1, {meta['steps']} DDIM steps, a "
@@ -345,7 +359,11 @@ def report(calls: Calls, meta: dict) -> tuple[str, dict]:
         "",
         header.format("setting, ms"),
         rule,
-        *(f"| {name} | " + " | ".join(f"{v[k] * 1000:.0f}" for k in keys) + " |" for name, v in wall.items()),
+        *(
+            f"| {name} | " + " | ".join(f"{v[k] * 1000:.0f}" if k in v else "-" for k in keys) + " |"
+            for name, v in wall.items()
+            if v
+        ),
         "",
         header.format("ratio of seconds"),
         rule,
@@ -408,7 +426,9 @@ def main(argv: list[str] | None = None) -> None:
     torch.manual_seed(0)
     conditions = RunConditions()
     print("building CAGE (DINOv2-L), DP (ResNet-50 x 2) and RISE-lite at full size ...", flush=True)
-    policies = {name: policy.to(device) for name, policy in build_policies(args.smoke).items()}
+    policies = {
+        name: policy.to(device) for name, policy in build_policies(args.smoke, "bf16" in precisions).items()
+    }
     if args.compile_denoiser:  # on the device already: the mode (CUDA graphs or not) follows it
         for name in ("CAGE", "DP"):
             policies[f"{name}, compiled denoiser"] = copy.deepcopy(policies[name])

@@ -28,6 +28,8 @@ def test_latency_compares_the_official_way_with_ours_at_both_intervals(tmp_path,
     assert all(v > 0 for by in record["seconds"].values() for v in by.values())
     assert "| CAGE, ours |" in (tmp_path / "latency.md").read_text()
     assert set(record["cpu_time_ratios"]) == set(record["ratios"])
+    # bf16 with the weight copies against autocast alone: a bf16 row only.
+    assert set(record["ratios"]["CAGE ours / ours, bf16 by autocast alone"]) == {"bf16, N=4", "bf16, N=1"}
     # The phases are parts of the call: each is timed, none counted twice ("the rest" is what is left).
     for setting in ("CAGE, official way", "CAGE, ours", "DP, ours"):
         for parts in record["phases_s"][setting].values():

@@ -47,7 +47,8 @@ demo: install
 # keys and values once per prediction) at a prediction every 4 and every step, CAGE against DP; then the
 # training step of make demo's preset (batch 32) and of the paper's CAGE (batch 2 on CPU), and data loading
 # (DemoDataModule against per-window decoding and raw JPEG decode). Tables and JSON
-# go to benchmarks/results/ (about 15 minutes on 2 CPU cores; on a GPU: benchmarks/gpu.sh).
+# go to benchmarks/results/ (about 16 minutes on 2 CPU cores, bf16 rows included where the CPU computes in
+# bf16; on a GPU: benchmarks/gpu.sh).
 bench: install
 	$(PY) benchmarks/latency.py
 	$(PY) benchmarks/train_step.py --policy demo --batch 32 --steps 5

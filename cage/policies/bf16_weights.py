@@ -3,8 +3,8 @@
 Under bf16 autocast a Linear or convolution casts its float32 weight and bias to bf16 when it runs (once
 per autocast region for weights that require grad, at every call for the others). For a batch-1
 prediction that is a pass over every weight: CAGE's ~720 M parameters, ~4 GB of memory traffic per
-prediction, a quarter of its bf16 time on a CPU. `Bf16Weights.swapped_in` runs a region with copies made
-once in their place: the same rounding, so the same results bit for bit.
+prediction, about a tenth of its bf16 time on a 2-core CPU (`make bench`). `Bf16Weights.swapped_in` runs a
+region with copies made once in their place: the same rounding, so the same results bit for bit.
 """
 
 from __future__ import annotations

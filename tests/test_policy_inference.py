@@ -117,13 +117,16 @@ def tiny_dp() -> DP:
               unet_down_dims=(16, 32), num_inference_steps=3)  # fmt: skip
 
 
+@pytest.mark.parametrize("precision", ["32-true", "bf16-mixed"])
 @pytest.mark.parametrize("make", [tiny_cage, tiny_dp], ids=["cage", "dp"])
-def test_compiled_denoiser_predicts_the_eager_actions_from_one_graph(make) -> None:
+def test_compiled_denoiser_predicts_the_eager_actions_from_one_graph(make, precision) -> None:
     """Every DDIM step of every prediction runs one traced graph: the condition's keys and values are all
-    computed before the loop, nothing breaks the graph, and a new observation does not retrace."""
+    computed before the loop, nothing breaks the graph, and a new observation does not retrace (in bf16:
+    the weight copies swapped in at each prediction are the same tensors)."""
     torch.manual_seed(0)
     eager = make().eval()
     eager.prepare_for_inference()
+    eager.set_inference_precision(precision)
     compiled = copy.deepcopy(eager)
     graphs = []
 

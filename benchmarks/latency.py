@@ -186,21 +186,18 @@ def timed(fn: Callable[[], object], device: torch.device) -> tuple[float, float]
     return time.perf_counter() - start, time.process_time() - cpu_start
 
 
-PHASES = {  # phase -> the policy's attribute whose calls it times
-    "encoder": "image_tokens",
-    "observation encoding": "encode_observations",
-    "denoiser": "predict_noise",
-}
-
-
 @contextmanager
 def phase_timer(policy: DiffusionPolicy, device: torch.device) -> Iterator[dict[str, float]]:
     """Seconds spent, while inside, in the image encoder (token cache included), in the whole observation
     encoding (the encoder, then e.g. CAGE's perceiver) and in the denoiser's calls (all DDIM steps); filled
     in on leaving. On a GPU from CUDA events, so that the calls timed stay unsynchronized."""
-    spent = dict.fromkeys(PHASES, 0.0)
+    attributes = {  # phase -> the policy's attribute whose calls it times
+        "encoder": "image_tokens",
+        "observation encoding": "encode_observations",
+        "denoiser": "compiled_denoiser" if policy.compiled_denoiser else "predict_noise",
+    }
+    spent = dict.fromkeys(attributes, 0.0)
     events: list[tuple[str, torch.cuda.Event, torch.cuda.Event]] = []
-    attributes = dict(PHASES, denoiser="compiled_denoiser" if policy.compiled_denoiser else "predict_noise")
     own = {a: policy.__dict__[a] for a in attributes.values() if a in policy.__dict__}  # official_way's
 
     def timing(phase: str, fn: Callable) -> Callable:
@@ -309,6 +306,12 @@ def parts(call: dict[str, float]) -> dict[str, float]:
     }
 
 
+def part_medians(calls: list[dict[str, float]]) -> dict[str, float]:
+    """The median of each of `parts` over ``calls``."""
+    split = [parts(call) for call in calls]
+    return {part: statistics.median(s[part] for s in split) for part in split[0]}
+
+
 def medians(calls: Calls, of: Callable[[dict[str, float]], float]) -> dict[str, dict[str, float]]:
     return {
         name: {k: statistics.median(map(of, c)) for k, c in by_key.items()} for name, by_key in calls.items()
@@ -329,22 +332,17 @@ def ratios(seconds: dict[str, dict[str, float]]) -> dict[str, dict[str, float]]:
                 f"{name}, ours, compiled denoiser",
                 f"{name}, ours",
             )
-    by_ratio = {
+    return {
         ratio: {k: seconds[top][k] / seconds[bottom][k] for k in seconds[bottom]}
         for ratio, (top, bottom) in pairs.items()
-        if top in seconds and bottom in seconds
+        if top in seconds and bottom in seconds  # the bf16-only row: not in an fp32-only run
     }
-    return {ratio: by_key for ratio, by_key in by_ratio.items() if by_key}  # bf16 rows: none in fp32 alone
 
 
 def report(calls: Calls, meta: dict) -> tuple[str, dict]:
     """The markdown tables (medians, ratios, phases) and the JSON record (every call)."""
     wall, cpu = medians(calls, lambda c: c["wall"]), medians(calls, lambda c: c["cpu"])
-    by_phase = {
-        name: {k: {part: statistics.median(parts(c)[part] for c in cs) for part in parts(cs[0])}
-               for k, cs in by_key.items()}
-        for name, by_key in calls.items()
-    }  # fmt: skip
+    by_phase = {name: {k: part_medians(cs) for k, cs in by_key.items()} for name, by_key in calls.items()}
     keys = list(wall["CAGE, official way"])
     header, rule = "| {} | " + " | ".join(keys) + " |", "|---|" + "---:|" * len(keys)
 
@@ -362,7 +360,6 @@ def report(calls: Calls, meta: dict) -> tuple[str, dict]:
         *(
             f"| {name} | " + " | ".join(f"{v[k] * 1000:.0f}" if k in v else "-" for k in keys) + " |"
             for name, v in wall.items()
-            if v
         ),
         "",
         header.format("ratio of seconds"),

@@ -1,8 +1,8 @@
 """What a benchmark ran on: the CPU, whether it computes in bf16, and how much of it the run really had.
 
-On a shared virtual machine the hypervisor can take a large share of the CPU time ("steal": 50 % of it was
-measured on this project's 2-core machine during one `make bench`), which slows every figure alike and
-makes seconds from different runs incomparable; each benchmark records the share it ran under.
+On a shared virtual machine the hypervisor can take a large share of the CPU time ("steal": 11-23 % over
+whole latency runs on this project's 2-core machine, 50 % at moments by `top`), which slows the figures
+and makes seconds from different runs incomparable; each benchmark records the share it ran under.
 """
 
 from __future__ import annotations
@@ -15,18 +15,21 @@ from pathlib import Path
 PROC_STAT, PROC_CPUINFO = Path("/proc/stat"), Path("/proc/cpuinfo")
 
 
-def cpu_name() -> str:
+def _cpuinfo(field: str) -> str:
+    """The first core's ``field`` in /proc/cpuinfo ("" where there is none)."""
     for line in PROC_CPUINFO.read_text().splitlines() if PROC_CPUINFO.exists() else []:
-        if line.startswith("model name"):
+        if line.startswith(field):
             return line.split(":", 1)[1].strip()
-    return platform.processor() or platform.machine()
+    return ""
+
+
+def cpu_name() -> str:
+    return _cpuinfo("model name") or platform.processor() or platform.machine()
 
 
 def cpu_has_native_bf16() -> bool:
     """Whether this CPU computes in bf16 (AVX-512 BF16 or AMX), rather than emulating it."""
-    lines = PROC_CPUINFO.read_text().splitlines() if PROC_CPUINFO.exists() else []
-    flags = next((line for line in lines if line.startswith("flags")), "")
-    return bool({"avx512_bf16", "amx_bf16"} & set(flags.split()))
+    return bool({"avx512_bf16", "amx_bf16"} & set(_cpuinfo("flags").split()))
 
 
 @dataclass(frozen=True)

@@ -108,8 +108,7 @@ class DiffusionPolicy(pl.LightningModule):
         self.data_manifest: dict[str, Any] | None = None
         self.token_cache: FrameTokenCache | None = None  # set by `prepare_for_inference`
         self.compiled_denoiser: CompiledDenoiser | None = None  # set by `compile_denoiser`
-        self.inference_precision: InferencePrecision = "32-true"  # set by `set_inference_precision`
-        self.bf16_weights: Bf16Weights | None = None  # bf16-mixed predictions' weights
+        self.bf16_weights: Bf16Weights | None = None  # set by `set_inference_precision("bf16-mixed")`
         # Means over every validation / test sample of all ranks (torchmetrics syncs them under DDP); their
         # states are not persistent, so weights and checkpoints are unchanged.
         self.val_errors = nn.ModuleDict({name: MeanMetric() for name in ACTION_ERRORS})
@@ -185,8 +184,12 @@ class DiffusionPolicy(pl.LightningModule):
         casting every weight at every prediction); "32-true" frees them."""
         if precision not in get_args(InferencePrecision):
             raise ValueError(f"precision must be one of {get_args(InferencePrecision)}, got {precision!r}")
-        self.inference_precision = precision
         self.bf16_weights = Bf16Weights(self) if precision == "bf16-mixed" else None
+
+    @property
+    def inference_precision(self) -> InferencePrecision:
+        """What `set_inference_precision` set ("32-true" until then)."""
+        return "32-true" if self.bf16_weights is None else "bf16-mixed"
 
     def reset(self) -> None:
         """Forget the frames of earlier predictions (at the start of an episode)."""

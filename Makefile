@@ -51,6 +51,7 @@ demo: install
 # bf16; on a GPU: benchmarks/gpu.sh).
 bench: install
 	$(PY) benchmarks/latency.py
+	$(PY) benchmarks/denoiser.py
 	$(PY) benchmarks/train_step.py --policy demo --batch 32 --steps 5
 	$(PY) benchmarks/train_step.py --policy full --batch 2 --steps 2
 	$(PY) benchmarks/data_loading.py

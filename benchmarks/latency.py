@@ -6,11 +6,12 @@ timed after the first call (from the second call on, min(N, T_o) frames per came
 
 - "official way": every frame of the T_o-frame window encoded at every call, one encoder call per frame
   (8 DINOv2-L calls for CAGE's 2 cameras x 4 frames), the condition's keys and values projected again at
-  every DDIM step, LoRA merged into per-camera copies (the official agent keeps its peft LoRA unmerged;
-  merged is the faster of the two);
+  every DDIM step, the UNets' convolutions on nn.Conv1d's own path (the official code's), LoRA merged into
+  per-camera copies (the official agent keeps its peft LoRA unmerged; merged is the faster of the two);
 - "ours": `prepare_for_inference` as `cage evaluate` and `cage deploy` run it: the frame-token cache (only
   the min(N, T_o) new frames per camera are encoded, all in one call per camera), keys and values once per
-  prediction; "ours, one base": LoRA unmerged, every camera's new frames in one call on one shared base;
+  prediction, the few-row convolutions as one matrix product on a CPU (`cage.nn.Conv1d`); "ours, one
+  base": LoRA unmerged, every camera's new frames in one call on one shared base;
   "ours, compiled denoiser" (``--compile_denoiser``): also `compile_denoiser` (CUDA graphs on a GPU);
   "ours, bf16 by autocast alone" (bf16 only): without the bf16 weight copies (`Bf16Weights`), autocast
   casting every weight at every prediction.
@@ -32,8 +33,10 @@ from __future__ import annotations
 import os
 
 # On a CPU shared with other jobs, OpenMP threads that spin while a sibling is descheduled make every
-# call 5-10x slower and erratic (measured here: DP 7-16 s instead of 1.3 s); waiting passively does not.
-# It must be set before torch loads its OpenMP runtime.
+# call 5-10x slower and erratic (measured here: DP 7-16 s instead of 1.3 s); waiting passively does not,
+# but on a quiet machine it makes the denoiser's many small calls slower (CAGE's Attn-UNet ~35 %:
+# benchmarks/denoiser.py keeps the default). OMP_WAIT_POLICY in the environment wins; it must be set
+# before torch loads its OpenMP runtime.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import argparse  # noqa: E402
@@ -54,6 +57,7 @@ from einops import rearrange  # noqa: E402
 
 from cage import constants as K  # noqa: E402
 from cage.data.actions import matrix_to_pose10  # noqa: E402
+from cage.nn.conv import stock_convolutions  # noqa: E402
 from cage.policies import CAGE, DP, DiffusionPolicy, RISELite  # noqa: E402
 
 from machine import RunConditions, cpu_has_native_bf16, cpu_name, describe  # noqa: E402
@@ -151,7 +155,7 @@ def _depth(camera: str, t_o: int) -> dict:
 @contextmanager
 def official_way(policy: DiffusionPolicy) -> Iterator[None]:
     """Run ``policy`` as the official agent: no token cache, one encoder call per frame, the condition's
-    keys and values projected at every denoising step."""
+    keys and values projected at every denoising step, nn.Conv1d's convolutions."""
     cache, encoder = policy.token_cache, policy.encoder
 
     def encode_each_frame(images: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -168,7 +172,8 @@ def official_way(policy: DiffusionPolicy) -> Iterator[None]:
     policy.image_tokens = encode_each_frame
     policy.fix_condition = lambda cond: cond
     try:
-        yield
+        with stock_convolutions(policy):
+            yield
     finally:
         policy.token_cache = cache
         del policy.image_tokens, policy.fix_condition
@@ -352,8 +357,8 @@ def report(calls: Calls, meta: dict) -> tuple[str, dict]:
 
     rows = [
         f"Inference latency per prediction (`predict_action`, batch 1, {meta['steps']} DDIM steps, a "
-        f"prediction every N control steps), {meta['device']}, {meta['threads']} threads, median of "
-        f"{meta['repeats']}; {describe(meta['machine'])}.",
+        f"prediction every N control steps), {meta['device']}, {meta['threads']} threads (OpenMP wait policy "
+        f"{meta['omp_wait_policy']}), median of {meta['repeats']}; {describe(meta['machine'])}.",
         "",
         header.format("setting, ms"),
         rule,
@@ -436,6 +441,7 @@ def main(argv: list[str] | None = None) -> None:
         "device": torch.cuda.get_device_name(device) if device.type == "cuda" else cpu_name(),
         "device_type": device.type,
         "threads": torch.get_num_threads(),
+        "omp_wait_policy": os.environ["OMP_WAIT_POLICY"],
         "torch": torch.__version__,
         "repeats": args.repeats,
         "smoke": args.smoke,

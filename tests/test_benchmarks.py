@@ -45,14 +45,26 @@ def test_the_phase_timer_leaves_the_policy_as_it_found_it(monkeypatch) -> None:
     policy = latency["build_policies"](smoke=True)["CAGE"]
     obs = next(latency["observations"](policy, 1, seed=0))
     cpu = torch.device("cpu")
+    convolutions = [m for m in policy.modules() if isinstance(m, torch.nn.Conv1d)]
     with latency["official_way"](policy):
         official = dict(policy.__dict__)
+        assert all("forward" in conv.__dict__ for conv in convolutions)  # nn.Conv1d's own path
         with latency["phase_timer"](policy, cpu) as spent:
             policy.predict_action(obs)
         assert policy.__dict__ == official  # official_way's own encoder call is back in place
     assert spent["encoder"] > 0 and spent["denoiser"] > 0
     assert spent["observation encoding"] >= spent["encoder"]
     assert not {"image_tokens", "encode_observations", "predict_noise"} & set(policy.__dict__)
+    assert convolutions and not any("forward" in conv.__dict__ for conv in convolutions)
+
+
+def test_denoiser_compares_cage_convolutions_with_nn_conv1d(tmp_path, monkeypatch) -> None:
+    run_script("denoiser.py", ["--smoke", "--repeats", "1", "--precision", "fp32", "bf16", "--out",
+               str(tmp_path)], monkeypatch)  # fmt: skip
+    record = json.loads((tmp_path / "denoiser_smoke.json").read_text())
+    assert set(record["medians"]) == {"CAGE, fp32", "DP, fp32", "CAGE, bf16", "DP, bf16"}
+    assert all(m[path]["ms"] > 0 for m in record["medians"].values() for path in ("nn.Conv1d", "cage"))
+    assert "| CAGE, bf16 |" in (tmp_path / "denoiser_smoke.md").read_text()
 
 
 def test_train_step_reports_time_and_what_the_average_holds(tmp_path, monkeypatch) -> None:

@@ -59,8 +59,10 @@ def test_cached_cage_predicts_the_plain_actions_and_encodes_each_frame_once(merg
     steps, interval = 7, 1
     for obs in sliding_windows(policy, steps, interval):
         noise = torch.randn(2, policy.action_horizon, 10)
+        # The DDIM steps carry the float rounding of encoding frames one at a time or all at once to ~1e-5
+        # (measured up to 1.3e-5); the two cameras' frames swapped change these actions by 0.016-0.10.
         assert torch.allclose(cached.predict_action(obs, noise=noise), plain.predict_action(obs, noise=noise),
-                              atol=1e-5)  # fmt: skip
+                              atol=1e-4)  # fmt: skip
     # Each of the 7 frames of 2 cameras and 2 episodes encoded once; the rest served from the cache.
     assert cached.token_cache.misses == steps * 2 * 2
     assert cached.token_cache.hits == steps * 3 * 2 * 2 - steps * 2 * 2

@@ -21,6 +21,7 @@ from einops import rearrange
 from torch import nn
 
 from cage.nn.attention import FixedCondition, TransformerBlock
+from cage.nn.conv import Conv1d
 from cage.nn.embeddings import DiffusionStepEmbedding
 from cage.nn.unet_blocks import (
     ConditionalResidualBlock1D,
@@ -100,7 +101,7 @@ class AttnUnet1D(nn.Module):
 
         self.step_embedding = DiffusionStepEmbedding(step_embed_dim, 4 * step_embed_dim)
         self.cond_norm = nn.LayerNorm(cond_dim)
-        self.conv_in = nn.Conv1d(input_dim, down_dims[0], kernel_size, padding=kernel_size // 2)
+        self.conv_in = Conv1d(input_dim, down_dims[0], kernel_size, padding=kernel_size // 2)
 
         level_dims = list(zip((down_dims[0], *down_dims[:-1]), down_dims, strict=True))  # (in, out)
         self.down_blocks = nn.ModuleList(
@@ -120,7 +121,7 @@ class AttnUnet1D(nn.Module):
         self.conv_out = nn.Sequential(
             nn.GroupNorm(num_groups, down_dims[0]),
             nn.Mish(),
-            nn.Conv1d(down_dims[0], input_dim, kernel_size, padding=kernel_size // 2),
+            Conv1d(down_dims[0], input_dim, kernel_size, padding=kernel_size // 2),
         )
 
         self.apply(self._init_weights)
@@ -274,7 +275,7 @@ class ConditionalUnet1D(nn.Module):
         )
         self.conv_out = nn.Sequential(
             Conv1dBlock(down_dims[0], down_dims[0], kernel_size, num_groups),
-            nn.Conv1d(down_dims[0], input_dim, 1),
+            Conv1d(down_dims[0], input_dim, 1),
         )
 
     def forward(

@@ -29,6 +29,7 @@ from einops import rearrange
 from torch import nn
 
 from cage.nn.attention import TransformerBlock
+from cage.nn.conv import Conv1d
 
 
 class ResNetBlock1D(nn.Module):
@@ -58,14 +59,12 @@ class ResNetBlock1D(nn.Module):
         self.out_channels = out_channels
         self.act = nn.Mish()
         self.norm1 = nn.GroupNorm(num_groups, in_channels)
-        self.conv1 = nn.Conv1d(in_channels, out_channels, kernel_size, padding=kernel_size // 2)
+        self.conv1 = Conv1d(in_channels, out_channels, kernel_size, padding=kernel_size // 2)
         self.norm2 = nn.GroupNorm(num_groups, out_channels)
         self.film = nn.Linear(step_embed_dim, 2 * out_channels)
         self.dropout = nn.Dropout(dropout)
-        self.conv2 = nn.Conv1d(out_channels, out_channels, kernel_size, padding=kernel_size // 2)
-        self.residual = (
-            nn.Conv1d(in_channels, out_channels, 1) if in_channels != out_channels else nn.Identity()
-        )
+        self.conv2 = Conv1d(out_channels, out_channels, kernel_size, padding=kernel_size // 2)
+        self.residual = Conv1d(in_channels, out_channels, 1) if in_channels != out_channels else nn.Identity()
 
     def forward(self, x: torch.Tensor, step_embedding: torch.Tensor) -> torch.Tensor:
         """(B, C_in, L), (B, E) -> (B, C_out, L)."""
@@ -81,7 +80,7 @@ class Conv1dBlock(nn.Sequential):
 
     def __init__(self, in_channels: int, out_channels: int, kernel_size: int, num_groups: int = 8):
         super().__init__(
-            nn.Conv1d(in_channels, out_channels, kernel_size, padding=kernel_size // 2),
+            Conv1d(in_channels, out_channels, kernel_size, padding=kernel_size // 2),
             nn.GroupNorm(num_groups, out_channels),
             nn.Mish(),
         )
@@ -118,9 +117,7 @@ class ConditionalResidualBlock1D(nn.Module):
         self.block1 = Conv1dBlock(in_channels, out_channels, kernel_size, num_groups)
         self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, (2 if film_scale else 1) * out_channels))
         self.block2 = Conv1dBlock(out_channels, out_channels, kernel_size, num_groups)
-        self.residual = (
-            nn.Conv1d(in_channels, out_channels, 1) if in_channels != out_channels else nn.Identity()
-        )
+        self.residual = Conv1d(in_channels, out_channels, 1) if in_channels != out_channels else nn.Identity()
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         """(B, C_in, L), (B, cond_dim) -> (B, C_out, L)."""
@@ -166,7 +163,7 @@ class UNetLevel1D(nn.Module):
         self.attentions = nn.ModuleList(attentions)
         channels = resnets[-1].out_channels
         if resample == "down":
-            self.resample = nn.Conv1d(channels, channels, 3, stride=2, padding=1)
+            self.resample = Conv1d(channels, channels, 3, stride=2, padding=1)
         elif resample == "up":
             self.resample = nn.ConvTranspose1d(channels, channels, 4, stride=2, padding=1)
         elif resample is None:

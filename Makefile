@@ -44,11 +44,11 @@ demo: install
 		--out $(DEMO_DIR)/evaluation/reliance.json
 
 # Inference latency per prediction at full size, the official agent's way against ours (frame-token cache,
-# keys and values once per prediction) at a prediction every 4 and every step, CAGE against DP; then the
-# training step of make demo's preset (batch 32) and of the paper's CAGE (batch 2 on CPU), and data loading
-# (DemoDataModule against per-window decoding and raw JPEG decode). Tables and JSON
-# go to benchmarks/results/ (about 16 minutes on 2 CPU cores, bf16 rows included where the CPU computes in
-# bf16; on a GPU: benchmarks/gpu.sh).
+# keys and values once per prediction) at a prediction every 4 and every step, CAGE against DP; a denoiser
+# call with cage's convolutions against nn.Conv1d's; then the training step of make demo's preset (batch
+# 32) and of the paper's CAGE (batch 2 on CPU), and data loading (DemoDataModule against per-window
+# decoding and raw JPEG decode). Tables and JSON go to benchmarks/results/ (about 18 minutes on 2 CPU
+# cores, bf16 rows included where the CPU computes in bf16; on a GPU: benchmarks/gpu.sh).
 bench: install
 	$(PY) benchmarks/latency.py
 	$(PY) benchmarks/denoiser.py

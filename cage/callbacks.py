@@ -6,7 +6,7 @@ from __future__ import annotations
 import time
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any
+from typing import Any, get_args
 
 import lightning.pytorch as pl
 import torch
@@ -16,7 +16,7 @@ from lightning.pytorch.loggers import MLFlowLogger
 from lightning.pytorch.utilities import rank_zero_info
 
 from cage import tracking
-from cage.constants import ACTION, CONFIG_FILENAME, ENSEMBLE_HORIZON
+from cage.constants import ACTION, CONFIG_FILENAME, ENSEMBLE_HORIZON, InferencePrecision
 
 RECORDED_KEYS = ("seed_everything", "trainer", "data", "model", "ckpt_path")
 
@@ -292,6 +292,9 @@ class ClosedLoopSuccess(Callback):
         inference_interval: control steps between two predictions.
         ensemble_horizon: leading steps of each chunk in the temporal ensemble.
         max_steps: cut episodes after this many control steps (default: the task's).
+        precision: the rollouts' inference precision, as `cage evaluate --precision` (a run that will be
+            deployed in bf16 selects its checkpoints in bf16); bf16's weight copies exist during the
+            evaluation only.
     """
 
     def __init__(
@@ -305,9 +308,13 @@ class ClosedLoopSuccess(Callback):
         inference_interval: int = 1,
         ensemble_horizon: int = ENSEMBLE_HORIZON,
         max_steps: int | None = None,
+        precision: InferencePrecision = "32-true",
     ) -> None:
         if every_n_epochs < 1 or trials < 1:
             raise ValueError(f"need every_n_epochs >= 1 and trials >= 1, got {every_n_epochs=} {trials=}")
+        if precision not in get_args(InferencePrecision):
+            raise ValueError(f"precision must be one of {get_args(InferencePrecision)}, got {precision!r}")
+        self.precision = precision
         self.task, self.every_n_epochs, self.trials = task, every_n_epochs, trials
         self.level, self.levels, self.seed = level, levels, seed
         self.inference_interval, self.ensemble_horizon, self.max_steps = (
@@ -357,6 +364,7 @@ class ClosedLoopSuccess(Callback):
             level_names=[self.level], levels=self.levels, trials=self.trials, seed=self.seed,
             inference_interval=self.inference_interval, ensemble_horizon=self.ensemble_horizon,
             video=False, max_steps=self.max_steps, name=f"step {trainer.global_step}",
+            precision=self.precision,
         )  # fmt: skip
         seconds = time.perf_counter() - start
         rates = {stage: float(results["success_rate"][self.level][stage]) for stage in results["stages"]}

@@ -100,3 +100,5 @@ def test_a_success_checkpoint_on_another_cadence_than_the_evaluations_is_refused
         callback.setup(SimpleNamespace(checkpoint_callbacks=[off]), None, "fit")
     with pytest.raises(ValueError, match="every_n_epochs >= 1 and trials >= 1"):
         ClosedLoopSuccess("transport", trials=0)
+    with pytest.raises(ValueError, match="precision must be one of"):
+        ClosedLoopSuccess("transport", precision="fp16")

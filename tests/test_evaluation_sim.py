@@ -6,9 +6,10 @@ import json
 from pathlib import Path
 
 import pytest
+import torch
 
 from cage.cli import main
-from cage.evaluation import evaluate, generate_positions
+from cage.evaluation import evaluate, evaluate_policy, generate_positions
 from cage.evaluation.positions import load_positions, recorded_positions_document, to_json
 from cage.sim import load_levels, task_spec
 from tests.test_policy_cage import tiny_cage
@@ -135,3 +136,20 @@ def test_a_positions_file_that_does_not_fit_is_one_clear_error(policy_folder: Pa
     with pytest.raises(ValueError, match=r"broken\.json: unreadable"):
         evaluate(policy_folder, "transport", trials=2, out=out, positions=tmp_path / "broken.json")
     assert not out.exists()
+
+
+def test_a_policy_in_memory_is_evaluated_at_the_precision_asked_and_left_as_it_was(tmp_path: Path) -> None:
+    """`evaluate_policy` (`ClosedLoopSuccess`'s): bf16 for the rollouts, the policy's own precision, its
+    weights (no bf16 copies kept) and its training mode after."""
+    policy = tiny_cage().train()
+    before = {name: p.clone() for name, p in policy.state_dict().items()}
+    results = evaluate_policy(policy, "transport", tmp_path, level_names="L0", trials=1, max_steps=3,
+                              video=False, precision="bf16-mixed")  # fmt: skip
+    assert results["settings"]["precision"] == "bf16-mixed"
+    assert results["levels"]["L0"]["records"][0]["steps"] == 3
+    assert policy.training and policy.inference_precision == "32-true" and policy.bf16_weights is None
+    after = policy.state_dict()
+    assert all(after[name].dtype == p.dtype and torch.equal(after[name], p) for name, p in before.items())
+    default = evaluate_policy(policy, "transport", tmp_path / "own", level_names="L0", trials=1, max_steps=3,
+                              video=False)  # fmt: skip
+    assert default["settings"]["precision"] == "32-true"

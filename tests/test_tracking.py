@@ -124,7 +124,7 @@ def test_closed_loop_success_is_a_training_metric_checkpoints_and_the_registry_s
     callbacks = callbacks["trainer"]["callbacks"]
     (closed_loop,) = [c for c in callbacks if c["class_path"].endswith("ClosedLoopSuccess")]
     assert callbacks[0]["init_args"]["every_n_epochs"] == closed_loop["init_args"]["every_n_epochs"]
-    closed_loop["init_args"].update(every_n_epochs=1, trials=1, max_steps=3)
+    closed_loop["init_args"].update(every_n_epochs=1, trials=1, max_steps=3, precision="bf16-mixed")
     callbacks[0]["init_args"]["every_n_epochs"] = 1
     code = main(
         ["fit", "--config", TRANSPORT, "--config", TINY, "--data.shards", str(synthetic_shards),
@@ -136,7 +136,8 @@ def test_closed_loop_success_is_a_training_metric_checkpoints_and_the_registry_s
     assert code == 0
     (run_dir,) = list((tmp_path / "runs").glob("*/*/"))
     steps = sorted(int(p.name.split("-")[1]) for p in (run_dir / "closed_loop").glob("step-*"))
-    assert steps == [2, 4] and (run_dir / "closed_loop" / "step-4" / "results.json").is_file()
+    results = json.loads((run_dir / "closed_loop" / "step-4" / "results.json").read_text())
+    assert steps == [2, 4] and results["settings"]["precision"] == "bf16-mixed"
     kept = sorted((run_dir / "checkpoints").glob("success-*.ckpt"))
     assert [p.name for p in kept] == ["success-epoch=0.ckpt", "success-epoch=1.ckpt"]  # the top 3 of 2
     state = torch.load(kept[-1], map_location="cpu", weights_only=True)["callbacks"]

@@ -120,21 +120,26 @@ def evaluate_policy(
     image_size: int | None = None,
     batch_size: int | None = None,
     name: str = "policy",
+    precision: InferencePrecision | None = None,
 ) -> dict[str, Any]:
     """`evaluate` for a policy in memory (a `DiffusionPolicy` being trained, say); the same arguments.
 
-    The policy is put in eval mode for the rollouts and left in the mode it was in.
+    The policy is put in eval mode for the rollouts and left in the mode it was in; ``precision`` (None:
+    the policy's own) is set for the rollouts and the policy's own set back after, which frees bf16's
+    weight copies.
     """
     setup = _SimSetup.make(task, levels, level_names, trials, None, max_steps, inference_interval,
                            ensemble_horizon)  # fmt: skip
-    was_training = policy.training
+    was_training, own_precision = policy.training, policy.inference_precision
     policy.eval()
     try:
+        policy.set_inference_precision(precision or own_precision)
         return setup.run(
             policy, Path(out), trials, seed, video, batch_size, image_size, str(policy.device),
             policy_info={"name": name},
         )  # fmt: skip
     finally:
+        policy.set_inference_precision(own_precision)
         policy.train(was_training)
 
 

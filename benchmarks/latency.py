@@ -5,13 +5,15 @@ steps (N = 4: the official agent's; N = 1: a prediction every step, which the te
 timed after the first call (from the second call on, min(N, T_o) frames per camera are new):
 
 - "official way": every frame of the T_o-frame window encoded at every call, one encoder call per frame
-  (8 DINOv2-L calls for CAGE's 2 cameras x 4 frames), the condition's keys and values projected again at
-  every DDIM step, the UNets' convolutions on nn.Conv1d's own path (the official code's), LoRA merged into
-  per-camera copies (the official agent keeps its peft LoRA unmerged; merged is the faster of the two);
+  (8 DINOv2-L calls for CAGE's 2 cameras x 4 frames), the condition's keys and values (CAGE) or FiLM
+  projections (DP) computed again at every DDIM step, the UNets' convolutions on nn.Conv1d's own path
+  (the official code's), LoRA merged into per-camera copies (the official agent keeps its peft LoRA
+  unmerged; merged is the faster of the two);
 - "ours": `prepare_for_inference` as `cage evaluate` and `cage deploy` run it: the frame-token cache (only
-  the min(N, T_o) new frames per camera are encoded, all in one call per camera), keys and values once per
-  prediction, the few-row convolutions as one matrix product on a CPU (`cage.nn.Conv1d`); "ours, one
-  base": LoRA unmerged, every camera's new frames in one call on one shared base;
+  the min(N, T_o) new frames per camera are encoded, all in one call per camera), keys and values or FiLM
+  projections of the condition once per prediction, the few-row convolutions as one matrix product on a
+  CPU (`cage.nn.Conv1d`); "ours, one base": LoRA unmerged, every camera's new frames in one call on one
+  shared base;
   "ours, compiled denoiser" (``--compile_denoiser``): also `compile_denoiser` (CUDA graphs on a GPU);
   "ours, bf16 by autocast alone" (bf16 only): without the bf16 weight copies (`Bf16Weights`), autocast
   casting every weight at every prediction.
@@ -155,7 +157,7 @@ def _depth(camera: str, t_o: int) -> dict:
 @contextmanager
 def official_way(policy: DiffusionPolicy) -> Iterator[None]:
     """Run ``policy`` as the official agent: no token cache, one encoder call per frame, the condition's
-    keys and values projected at every denoising step, nn.Conv1d's convolutions."""
+    keys and values or FiLM projections computed at every denoising step, nn.Conv1d's convolutions."""
     cache, encoder = policy.token_cache, policy.encoder
 
     def encode_each_frame(images: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -301,8 +303,8 @@ Calls = dict[str, dict[str, list[dict[str, float]]]]  # setting -> "fp32, N=4" -
 
 def parts(call: dict[str, float]) -> dict[str, float]:
     """A call's seconds in: the encoder, the rest of the observation encoding (CAGE's perceiver, DP's
-    projection), the denoiser's calls, and everything else (preprocessing the raw frames, the condition's
-    keys and values, DDIM's updates, decoding the actions)."""
+    projection), the denoiser's calls, and everything else (preprocessing the raw frames, what is fixed
+    of the condition for all steps, DDIM's updates, decoding the actions)."""
     return {
         "encoder": call["encoder"],
         "rest of the observation encoding": call["observation encoding"] - call["encoder"],

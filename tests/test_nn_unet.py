@@ -211,3 +211,35 @@ def test_a_fixed_condition_gives_the_same_noise_and_projects_each_key_value_once
         hook.remove()
     # Unfixed: every cross-attention projects at each of the 3 steps; fixed: no more.
     assert len(calls) == 4 * len(hooks)
+
+
+@pytest.mark.parametrize("film_scale", [True, False])
+def test_a_fixed_film_condition_gives_the_same_noise_and_projects_the_condition_once(film_scale: bool):
+    """DP's FiLM UNet in one prediction's DDIM loop: each FiLM layer's projection of the observation
+    features, computed before the first step, serves every step (only the step embedding is projected
+    there), with the outputs of the unfixed condition, for tokens or a flat condition."""
+    from cage.nn.unet_blocks import ConditionalResidualBlock1D
+
+    torch.manual_seed(0)
+    unet = ConditionalUnet1D(global_cond_dim=24, down_dims=(16, 32), num_groups=4, step_embed_dim=8,
+                             film_scale=film_scale).eval()  # fmt: skip
+    blocks = [m for m in unet.modules() if isinstance(m, ConditionalResidualBlock1D)]
+    with torch.no_grad():  # a distinct projection per block and bias: a mix-up would show
+        for block in blocks:
+            block.film[1].bias.normal_()
+    tokens = torch.randn(2, 3, 8)
+    calls = []
+    hooks = [block.film[1].register_forward_hook(lambda *_: calls.append(1)) for block in blocks]
+    fixed = unet.fix_condition(tokens)
+    assert fixed.shape == (2, 24) and not calls  # the whole FiLM Linear is not run when fixed
+    for step in (90, 50, 10):
+        sample, before = torch.randn(2, 16, 10), len(calls)
+        fixed_noise = unet(sample, step, fixed)
+        assert len(calls) == before
+        torch.testing.assert_close(fixed_noise, unet(sample, step, tokens), rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(fixed_noise, unet(sample, step, tokens.flatten(1)), rtol=1e-5, atol=1e-5)
+    for hook in hooks:
+        hook.remove()
+    assert len(calls) == 2 * 3 * len(blocks)  # unfixed: every block's FiLM at every step
+    with pytest.raises(ValueError, match="expected self.global_cond_dim=24"):
+        unet.fix_condition(torch.randn(2, 25))

@@ -14,6 +14,7 @@ import torch
 from cage import constants as K
 from cage.data.actions import matrix_to_pose10
 from cage.deploy.runtime import warm_up
+from cage.nn.unet_blocks import ConditionalResidualBlock1D
 from cage.policies import DP, DiffusionPolicy, RISELite
 from tests.test_policy_baselines import TINY_RISE, rise_batch
 from tests.test_policy_cage import tiny_cage
@@ -143,6 +144,30 @@ def test_compiled_denoiser_predicts_the_eager_actions_from_one_graph(make, preci
         assert torch.allclose(actions, eager.predict_action(obs, noise=noise), atol=1e-5)
     assert len(graphs) == 1
     assert compiled.compiled_denoiser.compiled is not None  # never fell back to eager
+
+
+@pytest.mark.parametrize(
+    "make", [tiny_dp, lambda: tiny_cage(denoiser="film_unet")], ids=["dp", "cage-film-unet"]
+)
+def test_film_unet_policies_project_their_observation_features_once_per_prediction(make) -> None:
+    """A prediction projects the observation features into every FiLM layer before its first DDIM step
+    (`ConditionalUnet1D.fix_condition`), with the actions of projecting them at every step."""
+    torch.manual_seed(0)
+    policy = make().eval()
+    policy.prepare_for_inference()
+    at_every_step = copy.deepcopy(policy)
+    at_every_step.fix_condition = lambda cond: cond
+    films = [m.film[1] for m in policy.noise_predictor.modules() if isinstance(m, ConditionalResidualBlock1D)]
+    calls = []
+    for film in films:
+        film.register_forward_hook(lambda *_: calls.append(1))
+    for obs in sliding_windows(policy, steps=3, interval=1):
+        noise = torch.randn(2, policy.action_horizon, 10)
+        actions = policy.predict_action(obs, noise=noise)
+        torch.testing.assert_close(
+            actions, at_every_step.predict_action(obs, noise=noise), rtol=1e-4, atol=1e-4
+        )
+    assert films and not calls  # only the step embedding's half of each FiLM Linear ran in the loop
 
 
 def test_denoiser_that_fails_to_compile_runs_eagerly_after_one_warning() -> None:

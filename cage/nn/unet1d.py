@@ -26,6 +26,8 @@ from cage.nn.embeddings import DiffusionStepEmbedding
 from cage.nn.unet_blocks import (
     ConditionalResidualBlock1D,
     Conv1dBlock,
+    FilmAtStep,
+    FixedFilmCondition,
     MidBlock1D,
     ResNetBlock1D,
     UNetLevel1D,
@@ -278,35 +280,55 @@ class ConditionalUnet1D(nn.Module):
             Conv1d(down_dims[0], input_dim, 1),
         )
 
+    def global_condition(self, cond: torch.Tensor) -> torch.Tensor:
+        """(B, G) or (B, M, D) tokens -> the (B, G) global condition, its width checked."""
+        if cond.dim() < 2:
+            raise ValueError(f"cond must be (B, G) or (B, M, D), got {tuple(cond.shape)}")
+        global_cond = rearrange(cond, "b ... -> b (...)")
+        if global_cond.shape[1] != self.global_cond_dim:
+            raise ValueError(
+                f"cond flattens to {global_cond.shape[1]} features, expected {self.global_cond_dim=}"
+            )
+        return global_cond
+
+    def fix_condition(self, cond: torch.Tensor) -> FixedFilmCondition:
+        """The global condition with every FiLM layer's projection of it, for all the denoising steps of one
+        prediction (`FixedFilmCondition`)."""
+        blocks = [m for m in self.modules() if isinstance(m, ConditionalResidualBlock1D)]
+        return FixedFilmCondition(self.global_condition(cond), blocks)
+
     def forward(
-        self, sample: torch.Tensor, timestep: torch.Tensor | int | float, cond: torch.Tensor
+        self,
+        sample: torch.Tensor,
+        timestep: torch.Tensor | int | float,
+        cond: torch.Tensor | FixedFilmCondition,
     ) -> torch.Tensor:
         """Predict the noise of a noisy sequence.
 
         Args:
             sample: (B, L, input_dim) noisy sequence.
             timestep: Diffusion step k: a number, a 0-d tensor or (B,) tensor (long or float).
-            cond: (B, G) global condition, or (B, M, D) tokens that are flattened to G = M * D.
+            cond: (B, G) global condition, (B, M, D) tokens that are flattened to G = M * D, or
+                `fix_condition`'s.
 
         Returns:
             (B, L, input_dim)
         """
-        if sample.dim() != 3 or cond.dim() < 2 or cond.shape[0] != sample.shape[0]:
+        if sample.dim() != 3 or len(cond.shape) < 2 or cond.shape[0] != sample.shape[0]:
             raise ValueError(
                 f"sample must be (B, L, D) and cond (B, G) or (B, M, D) with the same B, "
                 f"got {tuple(sample.shape)} and {tuple(cond.shape)}"
             )
-        global_cond = rearrange(cond, "b ... -> b (...)")  # (B, G)
-        if global_cond.shape[1] != self.global_cond_dim:
-            raise ValueError(
-                f"cond flattens to {global_cond.shape[1]} features, expected {self.global_cond_dim=}"
-            )
         batch, length, _ = sample.shape
 
-        # 1. FiLM condition: step embedding ++ observation features -> (B, E + G).
+        # 1. FiLM condition: step embedding ++ observation features -> (B, E + G), or the step embedding
+        #    beside the fixed projections of the features.
         timesteps = batch_timesteps(timestep, batch, sample.device)
         step_embedding = self.step_embedding(timesteps).to(sample.dtype)
-        film_cond = torch.cat([step_embedding, global_cond.to(sample.dtype)], dim=-1)
+        if isinstance(cond, FixedFilmCondition):
+            film_cond = FilmAtStep(step_embedding, cond)
+        else:
+            film_cond = torch.cat([step_embedding, self.global_condition(cond).to(sample.dtype)], dim=-1)
 
         # 2. Pad the length to a multiple of 2**(levels-1), repeating the last element.
         x = pad_length(rearrange(sample, "b l d -> b d l"), self.length_multiple)

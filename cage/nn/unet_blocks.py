@@ -20,8 +20,8 @@ The sinusoidal step embedding is diffusers' own (`cage.nn.embeddings.timestep_em
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from typing import Literal
+from collections.abc import Iterable, Sequence
+from typing import Literal, NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -86,6 +86,36 @@ class Conv1dBlock(nn.Sequential):
         )
 
 
+class FixedFilmCondition:
+    """A global condition (B, G) with each FiLM layer's projection of it, for all the DDIM steps of one
+    prediction (`ConditionalUnet1D.fix_condition`).
+
+    Diffusion Policy's FiLM layers read ``step embedding ++ condition``: the condition's half of each
+    projection (and its bias) is the same at every step, so it is computed once, before the first step,
+    and each step projects only the step embedding (nothing is written during the loop, which a compiled
+    or CUDA-graph denoiser needs).
+    """
+
+    def __init__(self, global_cond: torch.Tensor, blocks: Iterable[ConditionalResidualBlock1D]) -> None:
+        self.global_cond = global_cond
+        self._projections = {block: block.project_condition(global_cond) for block in blocks}
+
+    @property
+    def shape(self) -> torch.Size:
+        return self.global_cond.shape
+
+    def projection(self, block: ConditionalResidualBlock1D) -> torch.Tensor:
+        """``block``'s (B, F) projection of the condition, bias included."""
+        return self._projections[block]
+
+
+class FilmAtStep(NamedTuple):
+    """What a `ConditionalResidualBlock1D` reads at one denoising step of a fixed condition."""
+
+    step_embedding: torch.Tensor  # (B, E)
+    fixed: FixedFilmCondition
+
+
 class ConditionalResidualBlock1D(nn.Module):
     """Conv-first residual block of Diffusion Policy: Conv block -> FiLM -> Conv block, + residual.
 
@@ -119,16 +149,28 @@ class ConditionalResidualBlock1D(nn.Module):
         self.block2 = Conv1dBlock(out_channels, out_channels, kernel_size, num_groups)
         self.residual = Conv1d(in_channels, out_channels, 1) if in_channels != out_channels else nn.Identity()
 
-    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        """(B, C_in, L), (B, cond_dim) -> (B, C_out, L)."""
+    def forward(self, x: torch.Tensor, cond: torch.Tensor | FilmAtStep) -> torch.Tensor:
+        """(B, C_in, L), (B, cond_dim) or a step of a fixed condition -> (B, C_out, L)."""
         h = self.block1(x)
-        film = rearrange(self.film(cond), "b c -> b c 1")
+        if isinstance(cond, FilmAtStep):  # the step embedding's half of the projection, + the fixed half
+            step = cond.step_embedding
+            film = F.linear(self.film[0](step), self.film[1].weight[:, : step.shape[1]])
+            film = film + cond.fixed.projection(self)
+        else:
+            film = self.film(cond)
+        film = rearrange(film, "b c -> b c 1")
         if self.film_scale:
             scale, shift = film.chunk(2, dim=1)  # DP: scale first, then bias
             h = scale * h + shift
         else:
             h = h + film
         return self.block2(h) + self.residual(x)
+
+    def project_condition(self, global_cond: torch.Tensor) -> torch.Tensor:
+        """(B, G) -> (B, F): the FiLM projection of the condition (its last G inputs), bias included."""
+        linear = self.film[1]
+        weight = linear.weight[:, linear.in_features - global_cond.shape[1] :]
+        return F.linear(self.film[0](global_cond), weight, linear.bias)
 
 
 def _attend(block: TransformerBlock, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:

@@ -142,9 +142,12 @@ class DiffusionPolicy(pl.LightningModule):
         raise NotImplementedError
 
     def fix_condition(self, cond: torch.Tensor) -> Any:
-        """The condition as the denoiser takes it at every step of one prediction (`sample_actions`): a
-        policy whose denoiser can reuse work across the steps (attention keys and values) prepares it."""
-        return cond
+        """The condition as the denoiser takes it at every step of one prediction (`sample_actions`): the
+        noise predictor's ``fix_condition`` where it has one, which computes once what is the same at all
+        the steps (the Attn-UNet's cross-attention keys and values, the FiLM UNet's projections of the
+        observation features); else the condition itself."""
+        fix = getattr(getattr(self, "noise_predictor", None), "fix_condition", None)
+        return cond if fix is None else fix(cond)
 
     def encoder_parameters(self) -> list[nn.Parameter]:
         """Trainable parameters of the image encoder (they get `encoder_lr_ratio`)."""

@@ -233,11 +233,6 @@ class CAGE(DiffusionPolicy):
         sample = torch.cat([proprio, noisy_actions], dim=1)  # (B, T_o + T_a, 10)
         return self.noise_predictor(sample, timesteps, cond)[:, self.obs_horizon :]
 
-    def fix_condition(self, cond: torch.Tensor) -> Any:
-        if isinstance(self.noise_predictor, AttnUnet1D):
-            return self.noise_predictor.fix_condition(cond)  # keys and values once for all DDIM steps
-        return cond
-
     def encoder_parameters(self) -> list[nn.Parameter]:
         return [p for p in self.encoder.parameters() if p.requires_grad]
 

@@ -6,10 +6,10 @@ slowly when L is small. The 1-D UNets' denoising steps at inference are such pro
 positions (6 at the paper's deepest level) and most of the parameters. `F.linear` over the unfolded
 input, (L, C_in * k) rows against the same weight, is the same product in the layout GEMM is fast in:
 measured on 2 Zen 4 cores, 1024 -> 1024 channels, k = 5, L = 6 in float32, 4.0-7.2 ms by `F.conv1d`,
-1.9-2.6 ms so; a whole denoiser call 0.74-0.86x (`benchmarks/denoiser.py`). With many rows (training
-batches, long sequences) `nn.Conv1d`'s own path is mostly as fast or faster, and on a GPU it is cuDNN's:
-both are kept there. The parameters are `nn.Conv1d`'s: same state dict, same initialization, the same
-results to float rounding.
+1.9-2.6 ms so; a whole denoiser call 0.74-0.94x in fp32 over three runs of `benchmarks/denoiser.py`.
+With many rows (training batches, long sequences) `nn.Conv1d`'s own path is mostly as fast or faster,
+and on a GPU it is cuDNN's: both are kept there. The parameters are `nn.Conv1d`'s: same state dict, same
+initialization, the same results to float rounding.
 """
 
 from __future__ import annotations
@@ -22,9 +22,9 @@ import torch.nn.functional as F
 from einops import rearrange
 from torch import nn
 
-# Where the matrix product wins on CPU (measured, benchmarks/denoiser.py): at most this many output
-# positions in all (batch x length), and a weight of at least this many elements (below it, the unfolding's
-# overhead is more than the gain: ~20 us a call).
+# Where the matrix product wins on CPU (measured on the UNets' shapes at batch 1, 2, 4 and 16): at most this
+# many output positions in all (batch x length), and a weight of at least this many elements (below it, the
+# unfolding's overhead is more than the gain: ~20 us a call).
 MAX_MATMUL_ROWS = 16
 MIN_MATMUL_WEIGHTS = 2**17
 

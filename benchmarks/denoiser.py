@@ -22,8 +22,8 @@ import os
 import statistics
 import sys
 import time
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager, nullcontext
+from collections.abc import Callable
+from contextlib import nullcontext
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -55,16 +55,6 @@ def build_policies(smoke: bool) -> dict[str, DiffusionPolicy]:
     return policies
 
 
-@contextmanager
-def prediction_region(policy: DiffusionPolicy) -> Iterator[None]:
-    """What `predict_action` runs its networks under: bf16 autocast with the weight copies, or nothing."""
-    if policy.bf16_weights is None:
-        yield
-        return
-    with torch.autocast("cpu", dtype=torch.bfloat16), policy.bf16_weights.swapped_in():
-        yield
-
-
 def denoiser_call(policy: DiffusionPolicy) -> Callable[[], torch.Tensor]:
     """One denoising step's `predict_noise` on a batch of one, its condition computed once beforehand."""
     size, t_o = policy.image_size, policy.obs_horizon
@@ -76,11 +66,11 @@ def denoiser_call(policy: DiffusionPolicy) -> Callable[[], torch.Tensor]:
     }  # fmt: skip
     noisy = torch.randn(1, policy.action_horizon, K.ACTION_DIM, generator=generator)
     timesteps = torch.full((1,), 500, dtype=torch.long)
-    with torch.no_grad(), prediction_region(policy):
+    with torch.no_grad(), policy.precision_region():
         cond = policy.fix_condition(policy.encode_observations(batch))
 
     def call() -> torch.Tensor:
-        with torch.no_grad(), prediction_region(policy):
+        with torch.no_grad(), policy.precision_region():
             return policy.predict_noise(noisy, timesteps, cond, batch)
 
     return call

@@ -153,3 +153,8 @@ def test_a_policy_in_memory_is_evaluated_at_the_precision_asked_and_left_as_it_w
     default = evaluate_policy(policy, "transport", tmp_path / "own", level_names="L0", trials=1, max_steps=3,
                               video=False)  # fmt: skip
     assert default["settings"]["precision"] == "32-true"
+    policy.set_inference_precision("bf16-mixed")
+    copies = policy.bf16_weights
+    evaluate_policy(policy, "transport", tmp_path / "bf16", level_names="L0", trials=1, max_steps=3,
+                    video=False, precision="bf16-mixed")  # fmt: skip
+    assert policy.bf16_weights is copies  # already at the precision asked: its copies kept, not made again

@@ -131,15 +131,18 @@ def evaluate_policy(
     setup = _SimSetup.make(task, levels, level_names, trials, None, max_steps, inference_interval,
                            ensemble_horizon)  # fmt: skip
     was_training, own_precision = policy.training, policy.inference_precision
+    switch = precision is not None and precision != own_precision  # else its bf16 copies stay as they are
     policy.eval()
     try:
-        policy.set_inference_precision(precision or own_precision)
+        if switch:
+            policy.set_inference_precision(precision)
         return setup.run(
             policy, Path(out), trials, seed, video, batch_size, image_size, str(policy.device),
             policy_info={"name": name},
         )  # fmt: skip
     finally:
-        policy.set_inference_precision(own_precision)
+        if switch:
+            policy.set_inference_precision(own_precision)
         policy.train(was_training)
 
 

@@ -15,7 +15,8 @@ passed to `scaled_dot_product_attention`; and this block has no sub-layer the of
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Mapping
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -29,24 +30,27 @@ def _check_dropout(dropout: float) -> None:
 
 
 class FixedCondition:
-    """Condition tokens (B, M, Dc) with each cross-attention's key and value projections of them.
+    """A condition with what each of a denoiser's modules computes from it alone, for all the DDIM steps of
+    one prediction.
 
-    The DDIM loop calls the denoiser at every step with the same condition: its keys and values are the
-    same at all steps, so `AttnUnet1D.fix_condition` computes them once per prediction, all before the
-    first step (nothing is written during the loop, which a compiled or CUDA-graph denoiser needs).
+    The DDIM loop calls the denoiser at every step with the same condition: what a module computes from it
+    alone is the same at all steps, so the UNets' ``fix_condition`` compute it once per prediction, all
+    before the first step (nothing is written during the loop, which a compiled or CUDA-graph denoiser
+    needs): the Attn-UNet's cross-attention keys and values of its tokens (B, M, Dc), the FiLM UNet's
+    projections of its global condition (B, G).
     """
 
-    def __init__(self, tokens: torch.Tensor, attentions: Iterable[MultiHeadAttention]) -> None:
+    def __init__(self, tokens: torch.Tensor, projections: Mapping[nn.Module, Any]) -> None:
         self.tokens = tokens
-        self._key_values = {attention: attention.key_value(tokens) for attention in attentions}
+        self._projections = dict(projections)
 
     @property
     def shape(self) -> torch.Size:
         return self.tokens.shape
 
-    def key_value(self, attention: MultiHeadAttention) -> tuple[torch.Tensor, torch.Tensor]:
-        """``attention``'s (B, h, M, d) keys and values of the tokens."""
-        return self._key_values[attention]
+    def projection(self, module: nn.Module) -> Any:
+        """What ``module`` computed from the condition (a cross-attention: its (B, h, M, d) keys, values)."""
+        return self._projections[module]
 
 
 class MultiHeadAttention(nn.Module):
@@ -101,7 +105,7 @@ class MultiHeadAttention(nn.Module):
         """
         q = rearrange(self.to_q(x), "b n (h d) -> b h n d", h=self.num_heads)
         if isinstance(context, FixedCondition):
-            k, v = context.key_value(self)
+            k, v = context.projection(self)
         else:
             k, v = self.key_value(x if context is None else context)
         if mask is not None and mask.dim() == 3:

@@ -27,7 +27,6 @@ from cage.nn.unet_blocks import (
     ConditionalResidualBlock1D,
     Conv1dBlock,
     FilmAtStep,
-    FixedFilmCondition,
     MidBlock1D,
     ResNetBlock1D,
     UNetLevel1D,
@@ -159,8 +158,11 @@ class AttnUnet1D(nn.Module):
     def fix_condition(self, cond: torch.Tensor) -> FixedCondition:
         """(B, M, cond_dim) condition tokens, normalized, with every cross-attention's keys and values of
         them, for all the denoising steps of one prediction."""
-        blocks = [m for m in self.modules() if isinstance(m, TransformerBlock) and m.cross_attn is not None]
-        return FixedCondition(self.cond_norm(cond), [block.cross_attn for block in blocks])
+        tokens = self.cond_norm(cond)
+        attentions = [
+            m.cross_attn for m in self.modules() if isinstance(m, TransformerBlock) and m.cross_attn
+        ]
+        return FixedCondition(tokens, {attention: attention.key_value(tokens) for attention in attentions})
 
     def forward(
         self, sample: torch.Tensor, timestep: torch.Tensor | int | float, cond: torch.Tensor | FixedCondition
@@ -291,17 +293,19 @@ class ConditionalUnet1D(nn.Module):
             )
         return global_cond
 
-    def fix_condition(self, cond: torch.Tensor) -> FixedFilmCondition:
-        """The global condition with every FiLM layer's projection of it, for all the denoising steps of one
-        prediction (`FixedFilmCondition`)."""
+    def fix_condition(self, cond: torch.Tensor) -> FixedCondition:
+        """The (B, G) global condition with every FiLM layer's projection of it, for all the denoising steps
+        of one prediction: each FiLM layer reads step embedding ++ condition, and only the step's half
+        changes from step to step."""
+        global_cond = self.global_condition(cond)
         blocks = [m for m in self.modules() if isinstance(m, ConditionalResidualBlock1D)]
-        return FixedFilmCondition(self.global_condition(cond), blocks)
+        return FixedCondition(global_cond, {block: block.project_condition(global_cond) for block in blocks})
 
     def forward(
         self,
         sample: torch.Tensor,
         timestep: torch.Tensor | int | float,
-        cond: torch.Tensor | FixedFilmCondition,
+        cond: torch.Tensor | FixedCondition,
     ) -> torch.Tensor:
         """Predict the noise of a noisy sequence.
 
@@ -325,7 +329,7 @@ class ConditionalUnet1D(nn.Module):
         #    beside the fixed projections of the features.
         timesteps = batch_timesteps(timestep, batch, sample.device)
         step_embedding = self.step_embedding(timesteps).to(sample.dtype)
-        if isinstance(cond, FixedFilmCondition):
+        if isinstance(cond, FixedCondition):
             film_cond = FilmAtStep(step_embedding, cond)
         else:
             film_cond = torch.cat([step_embedding, self.global_condition(cond).to(sample.dtype)], dim=-1)

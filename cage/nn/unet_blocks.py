@@ -20,7 +20,7 @@ The sinusoidal step embedding is diffusers' own (`cage.nn.embeddings.timestep_em
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from typing import Literal, NamedTuple
 
 import torch
@@ -28,7 +28,7 @@ import torch.nn.functional as F
 from einops import rearrange
 from torch import nn
 
-from cage.nn.attention import TransformerBlock
+from cage.nn.attention import FixedCondition, TransformerBlock
 from cage.nn.conv import Conv1d
 
 
@@ -86,34 +86,12 @@ class Conv1dBlock(nn.Sequential):
         )
 
 
-class FixedFilmCondition:
-    """A global condition (B, G) with each FiLM layer's projection of it, for all the DDIM steps of one
-    prediction (`ConditionalUnet1D.fix_condition`).
-
-    Diffusion Policy's FiLM layers read ``step embedding ++ condition``: the condition's half of each
-    projection (and its bias) is the same at every step, so it is computed once, before the first step,
-    and each step projects only the step embedding (nothing is written during the loop, which a compiled
-    or CUDA-graph denoiser needs).
-    """
-
-    def __init__(self, global_cond: torch.Tensor, blocks: Iterable[ConditionalResidualBlock1D]) -> None:
-        self.global_cond = global_cond
-        self._projections = {block: block.project_condition(global_cond) for block in blocks}
-
-    @property
-    def shape(self) -> torch.Size:
-        return self.global_cond.shape
-
-    def projection(self, block: ConditionalResidualBlock1D) -> torch.Tensor:
-        """``block``'s (B, F) projection of the condition, bias included."""
-        return self._projections[block]
-
-
 class FilmAtStep(NamedTuple):
-    """What a `ConditionalResidualBlock1D` reads at one denoising step of a fixed condition."""
+    """What a `ConditionalResidualBlock1D` reads at one denoising step of a fixed condition
+    (`ConditionalUnet1D.fix_condition`)."""
 
     step_embedding: torch.Tensor  # (B, E)
-    fixed: FixedFilmCondition
+    fixed: FixedCondition  # each block's projection of the global condition
 
 
 class ConditionalResidualBlock1D(nn.Module):

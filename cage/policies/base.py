@@ -9,7 +9,8 @@ A subclass says what it observes (`data_spec`), how it encodes observations and 
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, get_args
 
@@ -194,6 +195,16 @@ class DiffusionPolicy(pl.LightningModule):
         """What `set_inference_precision` set ("32-true" until then)."""
         return "32-true" if self.bf16_weights is None else "bf16-mixed"
 
+    @contextmanager
+    def precision_region(self) -> Iterator[None]:
+        """What `predict_action` runs its networks under: in bf16, autocast with the weight copies swapped
+        in; in float32 nothing of its own (the caller's autocast, if any, applies)."""
+        if self.bf16_weights is None:
+            yield
+            return
+        with torch.autocast(self.device.type, dtype=torch.bfloat16), self.bf16_weights.swapped_in():
+            yield
+
     def reset(self) -> None:
         """Forget the frames of earlier predictions (at the start of an episode)."""
         if self.token_cache is not None:
@@ -300,10 +311,7 @@ class DiffusionPolicy(pl.LightningModule):
             batch[K.PROPRIO] = self.action_codec.encode(proprio, reference)
         elif spec.proprio or self.action_codec.is_relative:
             raise KeyError("predict_action: observation lacks 'proprio' (the TCP poses this policy needs)")
-        if self.bf16_weights is not None:  # else as the caller runs it (their autocast too)
-            with torch.autocast(self.device.type, dtype=torch.bfloat16), self.bf16_weights.swapped_in():
-                sampled = self.sample_actions(batch, noise=noise)
-        else:
+        with self.precision_region():
             sampled = self.sample_actions(batch, noise=noise)
         actions = self.action_codec.decode(sampled.float(), reference)
         return actions if camera_to_base is None else change_frame(camera_to_base, actions)

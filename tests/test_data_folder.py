@@ -73,6 +73,31 @@ def test_episodes_round_trip_and_broken_ones_are_dropped_with_the_file_named(sou
     assert "action.npy: shape (6, 7), expected (6, 10)" in reasons["episode_003"]
 
 
+def test_more_broken_episodes_are_dropped_with_the_file_named(source, tmp_path) -> None:
+    root = tree(tmp_path / "rig", [source[0]] * 5)
+    empty = root / "episode_001"  # no poses and no frames
+    for path in sorted(empty.rglob("*.png")):
+        path.unlink()
+    for name in ("proprio.npy", "action.npy"):
+        np.save(empty / name, np.zeros((0, 10), np.float32))
+    calibration = json.loads((root / "episode_002" / "cameras.json").read_text())
+    calibration["fixed"]["intrinsics"][2] = [0.0, 1.0]  # a row cut short
+    (root / "episode_002" / "cameras.json").write_text(json.dumps(calibration))
+    calibration = json.loads((root / "episode_003" / "cameras.json").read_text())
+    calibration["fixed"]["extrinsics"][2] = [-v for v in calibration["fixed"]["extrinsics"][2]]  # z flipped
+    (root / "episode_003" / "cameras.json").write_text(json.dumps(calibration))
+    frame = root / "episode_004" / "fixed" / "000005.png"
+    frame.rename(frame.with_name("\u00b2.png"))  # a digit to str.isdigit, not to int()
+    manifest = convert_folder(str(root), str(tmp_path / "shards"))
+    report = json.loads((Path(manifest).parent / REPORT_NAME).read_text())
+    assert [e["folder"] for e in report["episodes"]] == ["episode_000"]
+    reasons = {d["folder"]: d["reason"] for d in report["dropped"]}
+    assert "episode_001/proprio.npy: no poses" in reasons["episode_001"]
+    assert "episode_002/cameras.json: fixed.intrinsics must be 3 rows of 3 numbers" in reasons["episode_002"]
+    assert "Episode.extrinsics['fixed']: the rotation (3x3 block) is a reflection" in reasons["episode_003"]
+    assert "\u00b2.png: frame files are named by their index" in reasons["episode_004"]
+
+
 def test_strict_stops_at_the_first_broken_episode_and_writes_nothing(source, tmp_path, capsys) -> None:
     root = tree(tmp_path / "rig", source[:2])
     (root / "episode_001" / "fixed" / "000002.png").unlink()

@@ -15,7 +15,7 @@ from cage.data.manifest import resolve_shards
 from cage.data.shards import iter_episodes
 from cage.data.sources.poses import rotation_matrices
 from cage.data.sources.report import REPORT_NAME
-from cage.data.sources.rh20t import convert_rh20t
+from cage.data.sources.rh20t import RH20TDemoError, convert_rh20t, read_demo
 
 T0 = 1_718_346_093_000  # ms
 FIXED, IN_HAND = {1: "750612070851", 4: "f0172289"}, {1: "043322070878", 4: "045322071843"}
@@ -144,3 +144,11 @@ def test_a_folder_that_is_not_rh20t_shaped_is_one_clear_error(tmp_path, capsys) 
     (tmp_path / "demo_1").mkdir()
     assert main(["data", "convert", "rh20t", "--root", str(tmp_path), "--out", str(tmp_path / "shards")]) == 2
     assert "no task_XXXX_user_XXXX_scene_XXXX_cfg_XXXX demo folders" in capsys.readouterr().err
+
+
+def test_a_demo_whose_cameras_never_align_is_dropped_with_its_reason(tmp_path) -> None:
+    """No in-hand frame within the tolerance of any fixed frame: the demo's own error (which the converter
+    records as the reason it was dropped), not a failure of the whole conversion."""
+    demo = write_demo(tmp_path, "task_0001_user_0001_scene_0001_cfg_0001", 30, flexiv_poses(30), (500, 1000))
+    with pytest.raises(RH20TDemoError, match=rf"{demo.name}: fewer than 2 time steps .* within 10 ms$"):
+        read_demo(demo, None, 10.0, False, None)

@@ -124,6 +124,34 @@ def test_writer_refuses_to_overwrite_and_replaces_when_asked(episodes, tmp_path)
     assert load_manifest(out / "manifest.json")["num_episodes"] == 1
 
 
+def test_overwrite_replaces_only_the_shard_set(episodes, tmp_path):
+    """Files in the folder that are not the set's (another tar, notes) survive an overwrite."""
+    out = tmp_path / "set"
+    write_shards(episodes, out, episodes_per_shard=1, progress=False)
+    (out / "raw_recordings.tar").write_bytes(b"not a shard")
+    (out / "notes.txt").write_text("calibrated 2026-12-01")
+    write_shards(episodes[:1], out, progress=False, overwrite=True)
+    assert sorted(p.name for p in out.iterdir()) == [
+        "manifest.json",
+        "notes.txt",
+        "raw_recordings.tar",
+        "shard-000000.tar",
+    ]
+    # Without a set there is nothing to refuse to overwrite.
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "raw_recordings.tar").write_bytes(b"not a shard")
+    write_shards(episodes[:1], other, progress=False)
+    assert (other / "raw_recordings.tar").read_bytes() == b"not a shard"
+
+
+def test_writer_rejects_a_frame_rate_that_is_not_positive(episodes, tmp_path):
+    for fps in (0.0, -10.0, float("nan")):
+        with pytest.raises(ValueError, match="fps must be a positive frame rate"):
+            write_shards(episodes, tmp_path / "set", fps=fps, progress=False)
+    assert not (tmp_path / "set").exists()
+
+
 def test_writer_leaves_nothing_half_written(episodes, tmp_path):
     def failing():
         yield from episodes[:2]
@@ -203,6 +231,13 @@ def test_shard_missing_a_camera_is_named(episodes, copy_of_set, tmp_path):
         list(iter_episodes(shard_set, cameras=["fixed", "in_hand"]))
 
 
+@pytest.mark.parametrize(("damaged", "message"), [(b"{not json", "cannot read"), (b"[1, 2]", "holds a list")])
+def test_damaged_metadata_in_a_shard_is_named(copy_of_set, damaged, message):
+    rewrite_member(copy_of_set / "shard-000000.tar", "ep000001.metadata.json", lambda data: damaged)
+    with pytest.raises(ShardError, match=rf"shard-000000\.tar \[ep000001\]: .*{message}"):
+        list(iter_episodes(resolve_shards(copy_of_set)))
+
+
 def test_nan_action_in_a_shard_is_named(copy_of_set):
     def poison(data):
         action = np.load(io.BytesIO(data))
@@ -267,6 +302,14 @@ def test_write_synthetic_returns_the_manifest(tmp_path):
         ),
         (lambda e: {"depth": {"side": e.depth["fixed"]}}, r"Episode\.depth\['side'\]: no such camera"),
         (lambda e: {"action": np.zeros_like(e.action)}, r"Episode\.action: rot6d"),
+        (  # an axis flip between camera conventions: a reflection, which no rigid transform is
+            lambda e: {"extrinsics": {"fixed": e.extrinsics["fixed"] @ np.diag([1.0, 1.0, -1.0, 1.0])}},
+            r"Episode\.extrinsics\['fixed'\]: the rotation .* is a reflection",
+        ),
+        (  # millimetres against metres in the rotation's place
+            lambda e: {"extrinsics": {"fixed": e.extrinsics["fixed"] @ np.diag([2.0, 2.0, 2.0, 1.0])}},
+            r"Episode\.extrinsics\['fixed'\]: the rotation .* is not orthonormal",
+        ),
     ],
 )
 def test_episode_validate_names_the_field(episodes, change, message):

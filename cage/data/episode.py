@@ -22,6 +22,7 @@ CAMERA_NAME = re.compile(r"^[A-Za-z0-9_-]+$")
 # rot6d rows must be the first two rows of a rotation matrix; a converter that mixes up quaternion
 # conventions or units produces rows far outside this tolerance.
 _ROT6D_TOLERANCE = 1e-2
+_ROTATION_TOLERANCE = 1e-2  # the same for the rotation of a camera's extrinsics
 
 
 @dataclass
@@ -100,8 +101,16 @@ class Episode:
                 matrix = _array(f"{name}[{camera!r}]", matrix, None, shape=shape)
                 _check_finite(f"{name}[{camera!r}]", matrix)
         for camera, matrix in self.extrinsics.items():
+            where = f"Episode.extrinsics[{camera!r}]"
             if not np.allclose(matrix[3], (0.0, 0.0, 0.0, 1.0)):
-                raise ValueError(f"Episode.extrinsics[{camera!r}]: last row must be (0, 0, 0, 1)")
+                raise ValueError(f"{where}: last row must be (0, 0, 0, 1)")
+            # Poses are moved between frames with the inverse of a rigid transform (R^T, -R^T t): a scaled
+            # or mirrored matrix (an OpenGL / OpenCV axis flip) would move them wrongly, not fail.
+            rotation = np.asarray(matrix[:3, :3], np.float64)
+            if not np.allclose(rotation.T @ rotation, np.eye(3), atol=_ROTATION_TOLERANCE):
+                raise ValueError(f"{where}: the rotation (3x3 block) is not orthonormal")
+            if np.linalg.det(rotation) < 0:
+                raise ValueError(f"{where}: the rotation (3x3 block) is a reflection (determinant -1)")
         try:
             json.dumps(self.metadata)
         except (TypeError, ValueError) as exc:

@@ -21,7 +21,9 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import os
+import re
 import shutil
 import tarfile
 import tempfile
@@ -67,6 +69,7 @@ __all__ = [
 ]
 
 SHARD_NAME = "shard-{:06d}.tar"
+SHARD_FILE = re.compile(r"shard-\d{6,}\.tar")  # the names SHARD_NAME gives
 
 
 # ----------------------------------------------------------------------------------------------- writing
@@ -104,6 +107,8 @@ def write_shards(
     """
     if episodes_per_shard < 1:
         raise ValueError(f"episodes_per_shard must be >= 1, got {episodes_per_shard=}")
+    if not (math.isfinite(fps) and fps > 0):
+        raise ValueError(f"fps must be a positive frame rate, got {fps=}")
     out = Path(out_dir)
     existing = _existing_set(out)
     if existing and not overwrite:
@@ -128,9 +133,21 @@ def write_shards(
 
 
 def _existing_set(out: Path) -> list[Path]:
+    """The files of a shard set already in ``out``, its manifest first: the manifest, the shards it names
+    and any file named as this writer names shards (a set whose write was cut short). Other files in the
+    folder are not the set's: an overwrite leaves them alone."""
     if not out.is_dir():
         return []
-    return sorted(out.glob(MANIFEST_NAME)) + sorted(out.glob("*.tar"))
+    manifest = out / MANIFEST_NAME
+    shards = {path for path in out.glob("shard-*.tar") if SHARD_FILE.fullmatch(path.name)}
+    if manifest.is_file():
+        try:
+            named = [shard["file"] for shard in json.loads(manifest.read_text())["shards"]]
+        except (OSError, ValueError, KeyError, TypeError):
+            named = []  # an unreadable manifest: the files named as shards are the set's
+        shards |= {out / name for name in named if isinstance(name, str) and (out / name).parent == out}
+        return [manifest, *sorted(path for path in shards if path.is_file())]
+    return sorted(shards)
 
 
 def _write_staged(episodes, staging: Path, per_shard: int, fps: float, quality: int, progress: bool) -> dict:
@@ -373,7 +390,7 @@ def decode_record(
         timestamps=timestamps,
         intrinsics=_calibration(record, "intrinsics", cameras, where),
         extrinsics=_calibration(record, "extrinsics", cameras, where),
-        metadata=json.loads(record.get("metadata.json", b"{}")),
+        metadata=_load_metadata(record, where),
     )
     try:
         episode.validate()
@@ -389,6 +406,16 @@ def _load_npy(record: dict[str, Any], name: str, where: str) -> np.ndarray:
         return np.load(io.BytesIO(record[name]), allow_pickle=False)
     except (OSError, ValueError) as exc:
         raise ShardError(f"{where}: cannot read '{name}' ({exc})") from exc
+
+
+def _load_metadata(record: dict[str, Any], where: str) -> dict[str, Any]:
+    try:
+        metadata = json.loads(record.get("metadata.json", b"{}"))
+    except (UnicodeDecodeError, ValueError) as exc:
+        raise ShardError(f"{where}: cannot read 'metadata.json' ({exc})") from exc
+    if not isinstance(metadata, dict):
+        raise ShardError(f"{where}: 'metadata.json' holds a {type(metadata).__name__}, not an object")
+    return metadata
 
 
 def _calibration(record: dict[str, Any], kind: str, cameras: list[str], where: str) -> dict[str, np.ndarray]:

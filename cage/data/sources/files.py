@@ -21,6 +21,8 @@ def read_rgb_frames(paths: Sequence[Path], error: type[Exception], resize: int |
         error: the exception raised for a file that cannot be decoded or has another size.
         resize: the frames' shorter side after decoding (default: as recorded).
     """
+    if not paths:
+        raise error("no frames to read")
     frames: list[np.ndarray] = []
     for path in paths:
         try:

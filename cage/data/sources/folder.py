@@ -32,6 +32,7 @@ from cage.data.sources.report import write_converted, write_report
 from cage.utils import progress_bar
 
 POSE_FILES = ("proprio.npy", "action.npy")
+CALIBRATION_SHAPES = {"intrinsics": (3, 3), "extrinsics": (4, 4)}  # cameras.json: camera -> kind -> rows
 
 
 class FolderEpisodeError(ValueError):
@@ -46,6 +47,8 @@ def read_episode_folder(folder: Path, cameras: list[str], fps: float) -> Episode
     """
     proprio, action = (_array(folder / name, ndim=2) for name in POSE_FILES)
     num_frames = len(proprio)
+    if num_frames == 0:
+        raise FolderEpisodeError(f"{folder / POSE_FILES[0]}: no poses (an episode needs at least one frame)")
     for name, poses in zip(POSE_FILES, (proprio, action), strict=True):
         if poses.shape != (num_frames, 10):
             raise FolderEpisodeError(
@@ -67,12 +70,8 @@ def read_episode_folder(folder: Path, cameras: list[str], fps: float) -> Episode
         proprio=proprio.astype(np.float32),
         action=action.astype(np.float32),
         timestamps=timestamps,
-        intrinsics={
-            c: np.asarray(v["intrinsics"], float) for c, v in calibration.items() if "intrinsics" in v
-        },
-        extrinsics={
-            c: np.asarray(v["extrinsics"], float) for c, v in calibration.items() if "extrinsics" in v
-        },
+        intrinsics={c: v["intrinsics"] for c, v in calibration.items() if "intrinsics" in v},
+        extrinsics={c: v["extrinsics"] for c, v in calibration.items() if "extrinsics" in v},
         metadata=metadata,
     )
     try:
@@ -166,7 +165,7 @@ def _frames(folder: Path, num_frames: int) -> np.ndarray:
         raise FolderEpisodeError(f"{folder}: no such camera folder")
     by_index: dict[int, Path] = {}
     for path in _images(folder):
-        if not path.stem.isdigit():
+        if not (path.stem.isascii() and path.stem.isdigit()):  # "²".isdigit() too, which int() refuses
             raise FolderEpisodeError(f"{path}: frame files are named by their index (0.jpg, 000001.png, ...)")
         by_index[int(path.stem)] = path
     missing = sorted(set(range(num_frames)) - set(by_index))
@@ -199,9 +198,20 @@ def _cameras_json(path: Path, cameras: list[str]) -> dict[str, dict[str, Any]]:
     unknown = sorted(set(calibration) - set(cameras))
     if unknown:
         raise FolderEpisodeError(f"{path}: cameras {unknown} are not converted (cameras: {cameras})")
+    matrices: dict[str, dict[str, np.ndarray]] = {}
     for camera, entry in calibration.items():
-        if not isinstance(entry, dict) or not set(entry) <= {"intrinsics", "extrinsics"}:
+        if not isinstance(entry, dict) or not set(entry) <= set(CALIBRATION_SHAPES):
             raise FolderEpisodeError(
                 f"{path}: {camera!r} must hold 'intrinsics' (3x3) and/or 'extrinsics' (4x4)"
             )
-    return calibration
+        matrices[camera] = {}
+        for kind, value in entry.items():
+            try:
+                matrix = np.asarray(value, dtype=np.float64)
+            except (TypeError, ValueError):
+                matrix = None  # ragged rows or not numbers
+            if matrix is None or matrix.shape != CALIBRATION_SHAPES[kind]:
+                rows, cols = CALIBRATION_SHAPES[kind]
+                raise FolderEpisodeError(f"{path}: {camera}.{kind} must be {rows} rows of {cols} numbers")
+            matrices[camera][kind] = matrix
+    return matrices

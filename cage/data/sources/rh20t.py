@@ -240,6 +240,11 @@ def read_demo(
     nearest = np.abs(in_hand[None, :] - fixed[:, None]).argmin(axis=1)
     aligned = np.abs(in_hand[nearest] - fixed) <= tolerance_ms
     fixed, nearest = fixed[aligned], nearest[aligned]
+    too_few = (
+        f"{demo}: fewer than 2 time steps with a fixed frame, an in-hand frame within {tolerance_ms:g} ms"
+    )
+    if len(fixed) < 2:
+        raise RH20TDemoError(too_few)
     tcp_size = 7 if config.robot == "flexiv" else 6
     raw = {
         name: _stack([folders["fixed"] / name / f"{ts}.npy" for ts in fixed], size)
@@ -247,10 +252,7 @@ def read_demo(
     }
     valid = np.isfinite(raw["tcp"][:, :tcp_size]).all(axis=1) & np.any(raw["tcp"][:, :tcp_size] != 0, axis=1)
     if valid.sum() < 2:
-        raise RH20TDemoError(
-            f"{demo}: fewer than 2 time steps with a fixed frame, an in-hand frame within "
-            f"{tolerance_ms:g} ms and a valid TCP"
-        )
+        raise RH20TDemoError(f"{too_few} and a valid TCP")
     fixed, nearest = fixed[valid], nearest[valid]
     xyz, rotation = config.tcp(raw["tcp"][valid, :tcp_size].astype(np.float64))
     pose = np.concatenate([xyz, rotation[:, :2, :].reshape(-1, 6)], axis=1)

@@ -197,6 +197,28 @@ def test_history_starts_as_the_first_frame_repeated_and_inference_runs_every_int
     assert batch[K.IMAGES]["in_hand"].shape == (1, 4, 16, 16, 3) and batch[K.PROPRIO].shape == (1, 4, 10)
 
 
+class SamplingPolicy(RecordingPolicy):
+    """Draws from torch's global generator at every prediction, as a diffusion policy's noise does."""
+
+    def predict_action(self, obs: dict) -> torch.Tensor:
+        self.draws = [*getattr(self, "draws", []), torch.rand(1).item()]
+        return super().predict_action(obs)
+
+
+def test_trials_are_seeded_and_leave_the_callers_random_numbers_as_they_were() -> None:
+    """`ClosedLoopSuccess` rolls out inside a fit: its trials must not reset the fit's noise and dropout."""
+    draws = []
+    for caller_seed in (1, 2):
+        torch.manual_seed(caller_seed)
+        expected = torch.rand(4)
+        torch.manual_seed(caller_seed)
+        policy = SamplingPolicy()
+        rollout(policy, FakeEnv(), RolloutConfig(max_steps=8, inference_interval=4), seed=5)
+        assert torch.equal(torch.rand(4), expected)
+        draws.append(policy.draws)
+    assert draws[0] == draws[1] and len(draws[0]) == 2  # the trials' own seed, whatever the caller's state
+
+
 def test_depth_and_calibration_reach_the_policies_that_read_them() -> None:
     rgbd = RecordingPolicy()
     rgbd.data_spec = SimpleNamespace(depth_cameras=("fixed",), action_frame="fixed")  # as RISE-lite's

@@ -126,7 +126,8 @@ def rollout_batch(
         positions: initial object poses per episode (None: the environment draws them).
         trials: trial index per episode, recorded with its result.
         seed: seeds torch's global generator once, before the episodes start; the sampling noise of
-            a trial therefore depends on (seed, the batch it runs in).
+            a trial therefore depends on (seed, the batch it runs in). The generator's state from before
+            is back when the call returns.
         postprocess: command post-processing (default: `PostProcess.for_policy`).
         record_video: per episode, keep every ``config.video_stride``-th observation's images.
         progress: called with the fraction of one trial done, for a progress bar in trials.
@@ -147,11 +148,26 @@ def rollout_batch(
     record_video = record_video or [False] * len(envs)
     if hasattr(policy, "reset"):  # new episodes: nothing of earlier predictions is kept (token cache)
         policy.reset()
-    torch.manual_seed(seed)
-    episodes = [
-        _Episode(env, policy, config, horizon, TrialRecord(trial, seed, position), video)
-        for env, position, trial, video in zip(envs, positions, trials, record_video, strict=True)
-    ]
+    # The caller's random numbers (a fit's, for `ClosedLoopSuccess`) go on after the trials as if they had
+    # not run: the seed below is the trials' own.
+    with torch.random.fork_rng(devices=_cuda_devices(policy)):
+        torch.manual_seed(seed)
+        episodes = [
+            _Episode(env, policy, config, horizon, TrialRecord(trial, seed, position), video)
+            for env, position, trial, video in zip(envs, positions, trials, record_video, strict=True)
+        ]
+        _run_in_lockstep(episodes, policy, config, postprocess, progress)
+    return [e.finish() for e in episodes], [e.frames for e in episodes]
+
+
+def _run_in_lockstep(
+    episodes: list[_Episode],
+    policy: Policy,
+    config: RolloutConfig,
+    postprocess: PostProcess,
+    progress: Callable[[float], None] | None,
+) -> None:
+    """Step every running episode once per control step, with one ``predict_action`` call for all."""
     step_share = 1.0 / config.max_steps
     for step in range(config.max_steps):
         running = [e for e in episodes if not e.done]
@@ -170,7 +186,6 @@ def rollout_batch(
             episode.act(step, postprocess)
             if progress is not None:
                 progress(step_share * (config.max_steps - step) if episode.done else step_share)
-    return [e.finish() for e in episodes], [e.frames for e in episodes]
 
 
 class _Episode:
@@ -231,3 +246,11 @@ class _Episode:
         self.record.task_info = dict(self.env.task_info())
         self.record.success = bool(self.env.success)
         return self.record
+
+
+def _cuda_devices(policy: Policy) -> list[int]:
+    """The CUDA device ``policy`` samples its noise on, whose generator `torch.manual_seed` seeds too."""
+    device = getattr(policy, "device", None)
+    if isinstance(device, torch.device) and device.type == "cuda":
+        return [torch.cuda.current_device() if device.index is None else device.index]
+    return []

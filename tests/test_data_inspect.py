@@ -17,6 +17,8 @@ from cage.data.manifest import resolve_shards
 from cage.data.shards import iter_episodes, write_shards
 from cage.data.sources.synthetic import synthetic_episodes
 from cage.data.windows import DecodedEpisode
+from cage.policies.rise_lite import RISELite
+from tests.test_policy_baselines import TINY_RISE
 from tests.test_policy_cage import tiny_cage
 
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -99,6 +101,31 @@ def test_a_policy_brings_its_spec_and_normalization(synthetic_shards, tmp_path, 
     ]
     printed = capsys.readouterr().out
     assert "normalization: policy's, relative" in printed and "problems: none found" in printed
+
+
+def test_a_camera_frame_policy_checks_commands_in_its_frame(synthetic_shards, tmp_path) -> None:
+    """RISE-lite is served poses in the fixed camera's frame and its box is in that frame: the commands are
+    checked there (in the robot frame every one of them was outside the camera-frame box)."""
+    policy = RISELite(**TINY_RISE)
+    data = DemoDataModule(str(synthetic_shards), spec=policy.data_spec, val_episodes=0, num_workers=0)
+    data.setup("fit")
+    codec = data.action_codec
+    policy.action_codec.set_bounds(
+        codec.workspace_low.tolist(),
+        codec.workspace_high.tolist(),
+        float(codec.width_max),
+        codec.reach.tolist(),
+    )
+    policy.save_pretrained(tmp_path / "policy")
+    document = inspect_shards(
+        str(synthetic_shards),
+        policy=str(tmp_path / "policy"),
+        out=str(tmp_path / "out"),
+        episodes=[0],
+        draws=1,
+    )
+    assert document["problems"] == []
+    assert document["settings"]["workspace_box"]["from"] == "the policy's, in the fixed camera's frame"
 
 
 def test_bad_requests_are_one_clear_error(synthetic_shards, tmp_path, capsys) -> None:

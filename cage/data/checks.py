@@ -42,6 +42,7 @@ def find_problems(
     box: tuple[np.ndarray, np.ndarray, str],
     crops: Mapping[str, int],
     resize_size: int,
+    action: np.ndarray | None = None,
 ) -> list[Problem]:
     """Everything that looks wrong in one decoded episode.
 
@@ -52,10 +53,12 @@ def find_problems(
         box: (low, high, where it comes from) of the workspace box commanded positions must stay in.
         crops: fixed camera -> the side of the crop the policy sees (checked where objects are recorded).
         resize_size: the side the centre square is resized to before the crop.
+        action: (T, 10) the commanded poses in the frame of ``box`` (a policy's `DataSpec.action_frame`);
+            None: the episode's, in the robot frame.
     """
     problems = [*_frozen_cameras(index, episode), *_timestamps(index, episode.timestamps, fps)]
     low, high, where = box
-    xyz = episode.action[:, :3].astype(np.float64)
+    xyz = (episode.action if action is None else action)[:, :3].astype(np.float64)
     outside = np.flatnonzero(((xyz < low) | (xyz > high)).any(axis=1))
     if outside.size:
         worst = outside[np.argmax(np.maximum(low - xyz[outside], xyz[outside] - high).max(axis=1))]

@@ -108,6 +108,8 @@ def inspect_shards(
         data.setup("fit")
         codec = codec or data.action_codec
         box = _workspace_box(shard_set.manifest, workspace_low, workspace_high, codec if folder else None)
+        if spec.action_frame is not None:  # the policy's box and a given one are in the frame it is served
+            box = (*box[:2], f"{box[2]}, in the {spec.action_frame} camera's frame")
         document, pictures = _inspect(data, spec, codec, box, episodes, frame, draws)
         document["settings"] = {
             "shards": str(shards), "policy": policy, "spec": asdict(spec), "data_options": options,
@@ -238,8 +240,10 @@ def _inspect(
         unit="episode",
     ):
         index = entry["index"]
-        problems += find_problems(index, episode, float(manifest["fps"]), box, crops, spec.resize_size)
-        decoded = DecodedEpisode.from_episode(index, episode, spec, depth_scale)
+        decoded = DecodedEpisode.from_episode(index, episode, spec, depth_scale)  # poses in the served frame
+        problems += find_problems(
+            index, episode, float(manifest["fps"]), box, crops, spec.resize_size, decoded.action.numpy()
+        )
         if stream.frames is not None:
             decoded = decoded.select(stream.frames[index])
         chunks = ranges.add(decoded.proprio, decoded.action, spec)

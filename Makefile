@@ -37,9 +37,9 @@ demo: install
 	$(CAGE) fit --config experiments/transport.yaml --config experiments/presets/cpu.yaml \
 		--config experiments/presets/cpu_cnn.yaml --data.shards $(DEMO_DIR)/shards \
 		--trainer.default_root_dir $(DEMO_DIR)/runs
-	$(CAGE) curve --run $(DEMO_RUN) $(DEMO_EVAL) --trials 6 --out $(DEMO_DIR)/curve
+	$(CAGE) curve --run $(DEMO_RUN) $(DEMO_EVAL) --trials 6 --out $(DEMO_DIR)/curve --overwrite true
 	$(CAGE) evaluate --ckpt $(DEMO_RUN)policy $(DEMO_EVAL) \
-		--levels default --trials 15 --out $(DEMO_DIR)/evaluation
+		--levels default --trials 15 --out $(DEMO_DIR)/evaluation --overwrite true
 	$(CAGE) reliance --ckpt $(DEMO_RUN)policy --shards $(DEMO_DIR)/shards \
 		--out $(DEMO_DIR)/evaluation/reliance.json
 

@@ -4,15 +4,20 @@ process and logs latencies; a killed inference process and late predictions make
 from __future__ import annotations
 
 import json
+import os
 import time
 
 import numpy as np
 import pytest
 
+from cage import constants as K
 from cage.cli import main
 from cage.deploy import DeployConfig, InferenceProcess, SimRig, run_loop
+from cage.deploy.runtime import InferenceError
+from cage.deploy.session import deploy_sim
 from cage.evaluation.control import PostProcess
 from tests.test_policy_cage import tiny_cage
+from tests.test_policy_inference import tiny_rise_lite
 
 
 @pytest.fixture(scope="module")
@@ -26,7 +31,7 @@ def test_cage_deploy_drives_the_simulator_at_its_rate_and_logs_latency(
     policy_folder, tmp_path, capsys
 ) -> None:
     code = main(["deploy", "--policy", str(policy_folder), "--robot", "sim", "--task", "transport",
-                 "--max_steps", "12", "--config.ready_ticks", "2", "--precision", "bf16-mixed",
+                 "--config.max_steps", "12", "--config.ready_ticks", "2", "--precision", "bf16-mixed",
                  "--out", str(tmp_path)])  # fmt: skip
     assert code == 0
     log = json.loads((tmp_path / "deploy_log.json").read_text())
@@ -46,6 +51,36 @@ def test_cage_deploy_drives_the_simulator_at_its_rate_and_logs_latency(
     assert log["holds"] >= 1  # the first tick, before any chunk has arrived
     printed = capsys.readouterr().out
     assert "prediction latency" in printed and "stages: reach" in printed
+    # A second session does not replace the first one's log unless asked to (and then before it starts).
+    code = main(["deploy", "--policy", str(policy_folder), "--robot", "sim", "--out", str(tmp_path)])
+    assert code == 2 and "already holds the log of a deployment session" in capsys.readouterr().err
+    assert json.loads((tmp_path / "deploy_log.json").read_text()) == log
+
+
+def test_a_schedule_the_policy_chunks_cannot_cover_is_refused_before_the_session(tmp_path) -> None:
+    folder = tmp_path / "policy"
+    tiny_cage(obs_horizon=2, action_horizon=4).save_pretrained(folder)
+    config = DeployConfig(inference_interval=8, ensemble_horizon=12)
+    with pytest.raises(ValueError, match=r"policy: T_a = 4 predicted steps: need 1 <= inference_interval"):
+        deploy_sim(folder, config=config, out=str(tmp_path / "out"))
+    assert not (tmp_path / "out").exists()
+
+
+def test_an_inference_process_that_dies_while_loading_is_reported_at_once(tmp_path) -> None:
+    """Killed or out of memory before a word: the start-up wait ends then, not at its timeout."""
+    import multiprocessing
+
+    inference = InferenceProcess.__new__(InferenceProcess)
+    context = multiprocessing.get_context("spawn")
+    inference.requests, inference.results = context.Queue(maxsize=1), context.Queue()
+    inference.process = context.Process(target=os._exit, args=(3,), daemon=True)
+    inference.process.start()
+    start = time.monotonic()
+    with pytest.raises(InferenceError, match=r"died while loading .*policy \(exit code 3\)"):
+        inference._first_message(tmp_path / "policy", timeout_s=120.0)
+    assert time.monotonic() - start < 60.0  # it did not wait for the timeout
+    with pytest.raises(ValueError, match="threads >= 1"):
+        InferenceProcess(tmp_path / "policy", threads=0)
 
 
 def test_a_killed_inference_process_holds_and_stops_the_arm(policy_folder) -> None:
@@ -113,6 +148,72 @@ class StillGripper:
 class BlackCamera:
     def read(self):
         return np.zeros((8, 8, 3), np.uint8)
+
+
+class TimedArm(RecordingArm):
+    def move_to(self, pose):
+        self.commands.append(("move", np.array(pose), time.perf_counter()))
+
+
+class TimedCamera(BlackCamera):
+    def __init__(self) -> None:
+        self.reads: list[float] = []
+
+    def read(self):
+        self.reads.append(time.perf_counter())
+        return super().read()
+
+
+def test_the_ready_pose_is_streamed_for_its_ticks_at_the_control_rate() -> None:
+    """`move_to` returns at once on a real arm: the ready pose is commanded once per tick for ready_ticks
+    ticks, and the first observation comes after them, not straight after the first command."""
+    arm, camera = TimedArm(), TimedCamera()
+    config = DeployConfig(hz=50.0, max_steps=1, ready_ticks=5)
+    pose = np.array([[0.5, 0.0, 0.2, -1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.05]] * 20)
+    run_loop(arm, StillGripper(), {"fixed": camera}, SlowInference(pose, 0.0), 1, config, PostProcess())
+    ready = [(p, t) for _, p, *t in arm.commands[: config.ready_ticks]]
+    assert all(np.allclose(p, config.ready_pose) for p, _ in ready)
+    first_command = ready[0][1][0]
+    assert camera.reads[0] - first_command >= config.ready_ticks / config.hz - 1e-3
+
+
+class SynchronousInference:
+    """A test double: `predict_action` of a policy in this process, answered at the next poll."""
+
+    def __init__(self, policy) -> None:
+        self.policy, self.answer, self.batches = policy, None, []
+
+    def submit(self, step, obs) -> bool:
+        self.batches.append(obs)
+        self.answer = (step, self.policy.predict_action(obs)[0].numpy(), 0.0)
+        return True
+
+    def poll(self):
+        answer, self.answer = self.answer, None
+        return [answer] if answer is not None else []
+
+
+def test_a_policy_that_reads_depth_gets_depth_and_calibration_from_the_rig() -> None:
+    policy = tiny_rise_lite().eval()
+    spec = policy.data_spec
+    rig = SimRig("transport", image_size=32)
+    inference = SynchronousInference(policy)
+    try:
+        cameras = {name: rig.cameras[name] for name in spec.cameras}
+        config = DeployConfig(max_steps=5, ready_ticks=1, hz=50.0)
+        log = run_loop(rig.robot, rig.gripper, cameras, inference, policy.obs_horizon, config,
+                       PostProcess(), depth_cameras=spec.depth_cameras)  # fmt: skip
+    finally:
+        rig.close()
+    assert log.error is None and log.steps == 5 and len(log.predictions) >= 1
+    batch = inference.batches[0]
+    assert batch[K.DEPTH]["fixed"].shape == (1, policy.obs_horizon, 32, 32)
+    assert (
+        batch[K.DEPTH]["fixed"].dtype == np.float32 and 0.1 < float(np.median(batch[K.DEPTH]["fixed"])) < 3.0
+    )
+    assert np.allclose(batch[K.INTRINSICS]["fixed"][0], rig.env.camera_params()["fixed"]["intrinsics"])
+    with pytest.raises(ValueError, match=r"depth cameras \['side'\] are not among the cameras"):
+        run_loop(rig.robot, rig.gripper, cameras, inference, 1, config, PostProcess(), depth_cameras=["side"])
 
 
 def test_late_predictions_hold_instead_of_replaying_stale_actions_and_poses_are_clipped() -> None:

@@ -38,6 +38,18 @@ def test_evaluate_in_the_simulator_writes_every_artifact(policy_folder: Path, tm
     for name in ("results.csv", "results.png", "positions.json", "positions.png"):
         assert (tmp_path / name).stat().st_size > 0, name
 
+    # The report is not replaced unless asked for (checked before the policy loads); replaced, the
+    # earlier report's videos of levels not run again go with it.
+    before = {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
+    with pytest.raises(FileExistsError, match=r"already holds an evaluation report.*--overwrite true"):
+        evaluate(policy_folder, "transport", trials=1, out=tmp_path, max_steps=2, level_names=levels[1:])
+    assert {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()} == before
+    again = evaluate(policy_folder, "transport", trials=1, out=tmp_path, max_steps=2, level_names=levels[1:],
+                     overwrite=True)  # fmt: skip
+    assert sorted(p.relative_to(tmp_path).as_posix() for p in (tmp_path / "videos").iterdir()) == [
+        again["artifacts"]["videos"][levels[1]]
+    ]
+
 
 def test_cli_runs_an_evaluation(policy_folder: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     level = next(iter(load_levels("default")))

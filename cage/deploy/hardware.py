@@ -17,11 +17,13 @@ depends on none. For a pose-streaming arm API (Flexiv RDK, UR RTDE and the like)
             self.client.stop_streaming()
 
 The frames of a `Camera` are the newest the device has (a camera thread keeps them fresh); the runtime
-never waits on one for longer than a read.
+never waits on one for longer than a read. A policy that reads depth (RISE-lite) needs a `DepthCamera`
+for each of its ``data_spec.depth_cameras``: depth aligned to the RGB frame, and the camera's calibration.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any, Protocol
 
 import numpy as np
@@ -68,6 +70,19 @@ class Camera(Protocol):
 
     def read(self) -> np.ndarray:
         """The newest frame, uint8 (H, W, 3) RGB."""
+        ...
+
+
+class DepthCamera(Camera, Protocol):
+    """An RGB-D camera, its depth aligned to its RGB frame."""
+
+    def read_depth(self) -> np.ndarray:
+        """The depth of the newest frame, uint16 (H, W) millimetres (0: no reading)."""
+        ...
+
+    def calibration(self) -> dict[str, np.ndarray]:
+        """The pinhole matrix of the depth frame and the camera-to-base pose:
+        ``{"intrinsics": (3, 3), "extrinsics": (4, 4)}``."""
         ...
 
 
@@ -154,8 +169,23 @@ class _SimCamera:
     def read(self) -> np.ndarray:
         return self.rig.obs["images"][self.name]
 
+    def read_depth(self) -> np.ndarray:
+        depth = self.rig.obs.get("depth", {})
+        if self.name not in depth:
+            raise KeyError(f"the simulator renders depth for {sorted(depth)} only, not for {self.name!r}")
+        return depth[self.name]
 
-def observe(robot: Robot, gripper: Gripper, cameras: dict[str, Camera]) -> dict[str, Any]:
-    """One observation as `cage.evaluation.control.ObservationHistory` takes it."""
+    def calibration(self) -> dict[str, np.ndarray]:
+        return self.rig.env.camera_params()[self.name]
+
+
+def observe(
+    robot: Robot, gripper: Gripper, cameras: dict[str, Camera], depth_cameras: Sequence[str] = ()
+) -> dict[str, Any]:
+    """One observation as `cage.evaluation.control.ObservationHistory` takes it (the depth of
+    ``depth_cameras``, `DepthCamera` s, too)."""
     proprio = np.concatenate([robot.tcp_pose(), [gripper.width()]]).astype(np.float32)
-    return {K.IMAGES: {name: camera.read() for name, camera in cameras.items()}, K.PROPRIO: proprio}
+    obs = {K.IMAGES: {name: camera.read() for name, camera in cameras.items()}, K.PROPRIO: proprio}
+    if depth_cameras:
+        obs[K.DEPTH] = {name: cameras[name].read_depth() for name in depth_cameras}
+    return obs

@@ -20,7 +20,7 @@ import queue
 import time
 import traceback
 import warnings
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -39,6 +39,8 @@ from cage.deploy.hardware import Camera, Gripper, Robot, observe
 from cage.evaluation.control import ObservationHistory, PostProcess
 from cage.evaluation.ensemble import TemporalEnsemble, check_schedule
 
+MAX_STEPS = 1000  # ticks of a session when nothing else says (the official deployment's max_timestep)
+
 
 class InferenceError(RuntimeError):
     """The inference process died or failed; the message carries its traceback."""
@@ -53,7 +55,8 @@ class DeployConfig:
         inference_interval: ticks between two prediction requests.
         ensemble_horizon: leading steps of each chunk that enter the temporal ensemble.
         ensemble_k: ensemble coefficients (translation, rotation, width).
-        max_steps: ticks before the session ends.
+        max_steps: ticks before the session ends; None: `MAX_STEPS` (the official deployment's
+            ``max_timestep``), or on the simulated rig (`deploy_sim`) the task's.
         deadline_s: a prediction outstanding for longer holds the arm (the official budget at 10 Hz and a
             prediction every 4 ticks: 0.4 s).
         ready_pose: (9,) pose the arm moves to before the first observation (official: xyz (0.4, 0, 0.22),
@@ -66,15 +69,17 @@ class DeployConfig:
     inference_interval: int = INFERENCE_INTERVAL
     ensemble_horizon: int = ENSEMBLE_HORIZON
     ensemble_k: tuple[float | None, float | None, float | None] = ENSEMBLE_K
-    max_steps: int = 1000
+    max_steps: int | None = None
     deadline_s: float = 0.4
     ready_pose: tuple[float, ...] | None = READY_POSE
     ready_width: float = READY_WIDTH
     ready_ticks: int = 10
 
     def __post_init__(self) -> None:
-        if not (self.hz > 0 and self.deadline_s > 0 and self.max_steps >= 1):
-            raise ValueError(f"need hz > 0, deadline_s > 0, max_steps >= 1: got {self}")
+        if not (self.hz > 0 and self.deadline_s > 0 and (self.max_steps is None or self.max_steps >= 1)):
+            raise ValueError(f"need hz > 0, deadline_s > 0, max_steps >= 1 (or None): got {self}")
+        if self.ready_ticks < 0:
+            raise ValueError(f"need ready_ticks >= 0, got {self.ready_ticks=}")
         check_schedule(self.inference_interval, self.ensemble_horizon)
 
 
@@ -134,6 +139,8 @@ class InferenceProcess:
     ):
         import torch.multiprocessing as mp
 
+        if threads < 1 or start_timeout_s <= 0:
+            raise ValueError(f"need threads >= 1 and start_timeout_s > 0, got {threads=} {start_timeout_s=}")
         context = mp.get_context("spawn")  # no fork of a process holding threads, a renderer or CUDA
         self.requests, self.results = context.Queue(maxsize=1), context.Queue()
         self.process = context.Process(
@@ -151,16 +158,32 @@ class InferenceProcess:
         )
         self.process.start()
         self.busy = False
-        try:
-            kind, *payload = self.results.get(timeout=start_timeout_s)
-        except queue.Empty:
-            self.close()
-            raise InferenceError(
-                f"the inference process did not load {policy_folder} in {start_timeout_s:g} s"
-            ) from None
+        kind, *payload = self._first_message(policy_folder, start_timeout_s)
         if kind != "ready":
             self.close()
             raise InferenceError(f"the inference process failed to load {policy_folder}:\n{payload[-1]}")
+
+    def _first_message(self, policy_folder: str | Path, timeout_s: float) -> tuple:
+        """ "ready" or "error" from the starting process; waits in short slices so that a process that died
+        without a word (killed, out of memory) is told at once, not after the whole timeout."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                return self.results.get(timeout=min(0.5, max(0.0, deadline - time.monotonic())))
+            except queue.Empty:
+                pass
+            if not self.process.is_alive():
+                try:  # its last message may have arrived just before it exited
+                    return self.results.get(timeout=0.5)
+                except queue.Empty:
+                    self.close()
+                    raise InferenceError(
+                        f"the inference process died while loading {policy_folder} "
+                        f"(exit code {self.process.exitcode})"
+                    ) from None
+            if time.monotonic() >= deadline:
+                self.close()
+                raise InferenceError(f"the inference process did not load {policy_folder} in {timeout_s:g} s")
 
     def submit(self, step: int, obs: dict[str, Any]) -> bool:
         """Hand over the observation of tick ``step``; False (nothing sent) while a prediction runs."""
@@ -210,8 +233,8 @@ def _serve(
     """The inference process: load the policy, then answer requests until a None arrives."""
     import torch
 
-    torch.set_num_threads(threads)
     try:
+        torch.set_num_threads(threads)
         from cage.policies import DiffusionPolicy
 
         policy = DiffusionPolicy.from_pretrained(folder, map_location=device).eval()
@@ -258,6 +281,7 @@ def run_loop(
     postprocess: PostProcess,
     done: Callable[[], bool] | None = None,
     on_tick: Callable[[int], None] | None = None,
+    depth_cameras: Sequence[str] = (),
 ) -> DeployLog:
     """Drive the robot with the policy behind ``inference`` until ``done()``, ``max_steps`` or a stop.
 
@@ -269,6 +293,8 @@ def run_loop(
         postprocess: what is done to a command before it is sent (`PostProcess.for_policy`).
         done: ends the session early when it returns True (the simulator: every stage reached).
         on_tick: called with the step at the end of every tick.
+        depth_cameras: the cameras whose depth the policy reads (``data_spec.depth_cameras``), each a
+            `DepthCamera`: its depth and calibration are served with every observation.
 
     Returns:
         The log. A KeyboardInterrupt or an `InferenceError` holds and stops the hardware; the log then
@@ -276,20 +302,29 @@ def run_loop(
     """
     log = DeployLog()
     period = 1.0 / config.hz
-    history = ObservationHistory(list(cameras), obs_horizon)
+    missing = [name for name in depth_cameras if name not in cameras]
+    if missing:
+        raise ValueError(f"depth cameras {missing} are not among the cameras {sorted(cameras)}")
+    history = ObservationHistory(list(cameras), obs_horizon, depth_cameras)
     ensemble = TemporalEnsemble(config.ensemble_horizon, config.ensemble_k)
     outstanding: tuple[int, float] | None = None  # (step, when) of the request in flight
     try:
         if config.ready_pose is not None:
+            # A target streamed at the control rate for ready_ticks ticks: move_to returns at once, and the
+            # arm needs the time to get there before the first observation is taken.
+            ready, next_tick = np.asarray(config.ready_pose, dtype=np.float64), time.perf_counter()
             for _ in range(config.ready_ticks):
                 gripper.move_to(config.ready_width)
-                robot.move_to(np.asarray(config.ready_pose, dtype=np.float64))
-        history.reset(observe(robot, gripper, cameras))
+                robot.move_to(ready)
+                next_tick += period
+                time.sleep(max(0.0, next_tick - time.perf_counter()))
+        calibration = {name: cameras[name].calibration() for name in depth_cameras}  # fixed for the session
+        history.reset(observe(robot, gripper, cameras, depth_cameras), calibration or None)
         next_tick = time.perf_counter()
         last_tick = None
-        for step in range(config.max_steps):
+        for step in range(config.max_steps or MAX_STEPS):
             if step:
-                history.push(observe(robot, gripper, cameras))
+                history.push(observe(robot, gripper, cameras, depth_cameras))
             if step % config.inference_interval == 0:
                 if inference.submit(step, history.batch()):
                     outstanding = (step, time.perf_counter())

@@ -18,6 +18,15 @@ from cage.utils import safe_file_name, write_atomic
 CONTROL_HZ = 10  # the simulator's control rate (one env.step = 0.1 s)
 
 
+def refuse_to_replace(path: Path, overwrite: bool, what: str) -> None:
+    """Raise, before any work, when ``path`` (a report's last file) exists and ``overwrite`` is not set."""
+    if path.exists() and not overwrite:
+        raise FileExistsError(
+            f"{path.parent} already holds {what} ({path.name}); pass --overwrite true to replace it, or "
+            "another --out"
+        )
+
+
 def write_report(
     out: Path,
     results: dict[str, Any],
@@ -26,6 +35,10 @@ def write_report(
 ) -> None:
     """Write every artifact atomically, ``results.json`` last (its presence means a complete report)."""
     out.mkdir(parents=True, exist_ok=True)
+    written = {f"videos/{safe_file_name(level)}{suffix}" for level, (_, suffix) in videos.items()}
+    for stale in sorted((out / "videos").glob("*")) if (out / "videos").is_dir() else []:
+        if stale.is_file() and f"videos/{stale.name}" not in written:  # a replaced report's other levels
+            stale.unlink()
     for level, (data, suffix) in videos.items():
         relative = f"videos/{safe_file_name(level)}{suffix}"
         (out / "videos").mkdir(exist_ok=True)

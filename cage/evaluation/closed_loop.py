@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from cage.constants import ENSEMBLE_HORIZON, INFERENCE_INTERVAL, InferencePrecision
-from cage.evaluation.artifacts import level_video, write_report
+from cage.evaluation.artifacts import level_video, refuse_to_replace, write_report
 from cage.evaluation.control import Policy, PostProcess
 from cage.evaluation.positions import check_positions, load_positions, positions_document
 from cage.evaluation.recorded import RecordedFrames, recorded_image_size
@@ -57,6 +57,7 @@ def evaluate(
     batch_size: int | None = None,
     positions: str | Path | None = None,
     precision: InferencePrecision = "32-true",
+    overwrite: bool = False,
 ) -> dict[str, Any]:
     """Closed-loop evaluation of an exported policy in the simulator, level by level.
 
@@ -83,6 +84,7 @@ def evaluate(
             (did the policy learn its own training data?); any report's ``positions.json`` also works.
         precision: float32 ("32-true") or bf16 autocast ("bf16-mixed": native on GPUs from Ampere on and
             CPUs with AVX-512 BF16 or AMX; `DiffusionPolicy.set_inference_precision`).
+        overwrite: replace the report already in ``out`` (its videos of levels not run again go too).
 
     Returns:
         The ``results.json`` document.
@@ -90,15 +92,17 @@ def evaluate(
     Raises:
         ValueError: an unknown task or level, a positions file of another task or with too few
             layouts, or a bad setting; nothing has run or been written then.
+        FileExistsError: ``out`` holds a report and ``overwrite`` is False; nothing has run then.
     """
     # Checked before the policy loads: a bad task, level or setting fails fast.
     setup = _SimSetup.make(task, levels, level_names, trials, positions, max_steps, inference_interval,
                            ensemble_horizon)  # fmt: skip
+    out = Path(out) if out is not None else Path("outputs") / "evaluation" / Path(policy_folder).name / task
+    refuse_to_replace(out / "results.json", overwrite, "an evaluation report")
     from cage.policies import DiffusionPolicy
 
     policy = DiffusionPolicy.from_pretrained(policy_folder, map_location=device)
     policy.set_inference_precision(precision)
-    out = Path(out) if out is not None else Path("outputs") / "evaluation" / Path(policy_folder).name / task
     return setup.run(
         policy, out, trials, seed, video, batch_size, image_size, device,
         policy_info={"name": Path(policy_folder).name, "folder": str(Path(policy_folder).resolve())},

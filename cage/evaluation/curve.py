@@ -23,6 +23,7 @@ from typing import Any
 
 from cage import tracking
 from cage.constants import ENSEMBLE_HORIZON, INFERENCE_INTERVAL, InferencePrecision
+from cage.evaluation.artifacts import refuse_to_replace
 from cage.evaluation.closed_loop import evaluate
 from cage.evaluation.plots import plot_curve
 from cage.utils import write_atomic
@@ -64,6 +65,7 @@ def learning_curve(
     ensemble_horizon: int = ENSEMBLE_HORIZON,
     track: bool = True,
     precision: InferencePrecision = "32-true",
+    overwrite: bool = False,
 ) -> dict[str, Any]:
     """Evaluate every kept checkpoint of a run at one level; write the curve.
 
@@ -81,6 +83,7 @@ def learning_curve(
         ensemble_horizon: leading steps of each chunk in the temporal ensemble, as `evaluate`'s.
         track: log each evaluation and the figure on the run (when it was tracked).
         precision: "32-true" or "bf16-mixed", as `evaluate`'s.
+        overwrite: replace the curve already in ``out`` (checked before anything runs).
 
     Returns:
         The ``curve.json`` document.
@@ -91,6 +94,7 @@ def learning_curve(
         raise ValueError(f"need trials >= 1, got {trials=}")
     checkpoints = kept_checkpoints(run)
     out = Path(out) if out is not None else Path(run) / "curve"
+    refuse_to_replace(out / "curve.json", overwrite, "a learning curve")
     points, reference = [], None
     folders = []  # (policy folder, where it came from, its training.json)
     for ckpt in checkpoints:

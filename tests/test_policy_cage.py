@@ -125,6 +125,24 @@ def test_bad_export_folder_is_a_clear_error(tmp_path: Path) -> None:
         DiffusionPolicy.from_pretrained(tmp_path)
 
 
+@pytest.mark.parametrize(
+    ("config", "message"),
+    [
+        ("{not json", r"config\.json: not JSON"),
+        ('{"init_args": {}}', r"config\.json: needs 'class_path'"),
+        ('{"class_path": "cage.policies.CAGE", "init_args": [1]}', r"config\.json: 'init_args' must be"),
+        (
+            '{"class_path": "cage.policies.CAGE", "init_args": {"nonexistent_arg": 1}}',
+            r"config\.json: init_args: .*unexpected keyword argument 'nonexistent_arg'",
+        ),
+    ],
+)
+def test_damaged_policy_config_names_the_file_and_field(tmp_path: Path, config: str, message: str) -> None:
+    (tmp_path / "config.json").write_text(config)
+    with pytest.raises((ValueError, TypeError), match=message):
+        DiffusionPolicy.from_pretrained(tmp_path)
+
+
 def test_folder_with_another_normalization_is_refused(tmp_path: Path) -> None:
     """A normalizer.json without the relative scale (older exports) or disagreeing with it is an error."""
     tiny_cage().save_pretrained(tmp_path / "policy")

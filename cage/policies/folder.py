@@ -88,11 +88,21 @@ def build_policy(folder: str | Path, base: type[DiffusionPolicy]) -> DiffusionPo
     config_path = Path(folder) / CONFIG_NAME
     if not config_path.is_file():
         raise FileNotFoundError(f"{config_path}: not a cage policy folder (no {CONFIG_NAME})")
-    config = json.loads(config_path.read_text())
+    try:
+        config = json.loads(config_path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{config_path}: not JSON ({exc})") from exc
+    if not isinstance(config, dict) or not isinstance(config.get("class_path"), str):
+        raise ValueError(f"{config_path}: needs 'class_path', the policy's class (cage.policies.CAGE)")
+    if not isinstance(config.get("init_args", {}), dict):
+        raise ValueError(f"{config_path}: 'init_args' must be an object of the class's arguments")
     policy_cls = policy_class(config["class_path"], base)
     if policy_cls is None:
         raise TypeError(f"{config_path}: class_path {config['class_path']!r} is not a {base.__name__}")
-    return policy_cls(**config["init_args"])
+    try:
+        return policy_cls(**config.get("init_args", {}))
+    except (TypeError, ValueError) as exc:  # an argument the class does not take, or a bad value
+        raise type(exc)(f"{config_path}: init_args: {exc}") from exc
 
 
 def policy_on_meta(folder: str | Path) -> DiffusionPolicy:

@@ -355,9 +355,9 @@ class ClosedLoopSuccess(Callback):
         from cage.evaluation.closed_loop import evaluate_policy
 
         policy = pl_module
-        for callback in trainer.callbacks:
-            if isinstance(callback, DiffusionEMA) and callback.averaged_module is not None:
-                policy = callback.averaged_module
+        for callback in trainer.callbacks:  # the weights ExportPolicy exports: any WeightAveraging's average
+            if isinstance(callback, WeightAveraging) and callback._average_model is not None:
+                policy = callback._average_model.module
         start = time.perf_counter()
         results = evaluate_policy(
             policy, self.task, run_directory(trainer) / "closed_loop" / f"step-{trainer.global_step}",

@@ -482,9 +482,11 @@ def test_frame_filter_serves_windows_over_the_kept_frames(tmp_path):
                 frames = kept[episode]
                 row = int(np.flatnonzero(frames == t)[0])  # FRAME_INDEX is the recorded frame
                 obs, action, _ = window_indices(len(frames), row, SPEC.obs_horizon, SPEC.action_horizon)
+                # A kept frame's action is the command recorded just before the next kept frame.
+                leading_on = np.append(frames[1:] - 1, frames[-1])
                 decoded = codec.decode(batch[ACTION][i], batch[REFERENCE_POSE][i])
                 assert torch.allclose(
-                    decoded, torch.from_numpy(raw[episode].action[frames[action]]), atol=1e-5
+                    decoded, torch.from_numpy(raw[episode].action[leading_on[action]]), atol=1e-5
                 )
                 proprio = codec.decode(batch[PROPRIO][i], batch[REFERENCE_POSE][i])
                 assert torch.allclose(proprio, torch.from_numpy(raw[episode].proprio[frames[obs]]), atol=1e-5)

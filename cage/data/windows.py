@@ -171,13 +171,21 @@ class DecodedEpisode:
         )
 
     def select(self, frames: np.ndarray) -> DecodedEpisode:
-        """The episode made of some of its rows, in the given order (the frames a filter keeps)."""
+        """The episode made of some of its rows, in increasing order (the frames a filter keeps).
+
+        A kept row's action is the command that leads to the next kept frame, the one recorded just before
+        it (the last row keeps its own): the kept frame's own command leads only one recorded step on, and
+        a window's actions are the moves between consecutive kept frames, as its observations are.
+        """
         rows = torch.from_numpy(np.asarray(frames, dtype=np.int64))
+        if len(rows) == 0 or bool((rows[1:] <= rows[:-1]).any()):
+            raise ValueError(f"episode {self.index}: select needs increasing rows, got {rows.tolist()[:8]}")
+        leading_on = torch.cat([rows[1:] - 1, rows[-1:]])
         return replace(
             self,
             images={c: take_frames(x, rows) for c, x in self.images.items()},
             proprio=self.proprio[rows],
-            action=self.action[rows],
+            action=self.action[leading_on],
             depth={c: d[rows.numpy()] for c, d in self.depth.items()},
             recorded_frames=self.recorded_frames[rows],
         )

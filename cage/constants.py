@@ -50,6 +50,8 @@ CONFIG_FILENAME = "config.yaml"
 INFERENCE_INTERVAL = 4
 ENSEMBLE_HORIZON = 12
 ENSEMBLE_K = (0.05, 0.05, -0.1)
+# One coefficient for all three groups, or one per group (None: no averaging there, the newest chunk's).
+EnsembleK = float | tuple[float | None, float | None, float | None]
 
 # The official deployment's ready pose: xyz (0.4, 0, 0.22) m in the robot base frame, the tool pointing
 # down (R = diag(-1, 1, -1), as rot6d), the gripper open 8 cm.

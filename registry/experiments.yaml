@@ -4,7 +4,9 @@
 #   method:     cage | dp | rise_lite: picks the preset's configs (registry/presets.yaml)
 #   configs:    the config stack
 #   label:      the row name in study tables
-#   evaluation: levels file (a name shipped with cage.sim or a path) and trials per level
+#   evaluation: levels file (a name shipped with cage.sim or a path) and trials per level; optionally the
+#               method's own temporal ensemble (ensemble_horizon, ensemble_k; default CAGE's: 12 and
+#               [0.05, 0.05, -0.1]), as `cage evaluate --ensemble_horizon --ensemble_k` take them
 # Train one outside a study: cage fit --config <configs...> [--config <preset configs...>]
 
 transport/cage:
@@ -68,7 +70,9 @@ transport/rise-lite:
   method: rise_lite
   configs: [experiments/transport.yaml, experiments/methods/rise_lite.yaml]
   label: RISE-lite
-  evaluation: {levels: default, trials: 15}
+  # RISE's protocol (the paper's Table: the ensemble over all T_a steps; RISE's eval.py weighs a chunk
+  # exp(-0.01 * its age in steps), newer ones more: -0.04 a chunk at a prediction every 4 steps)
+  evaluation: {levels: default, trials: 15, ensemble_horizon: 20, ensemble_k: -0.04}
 
 dumping/cage:
   task: dumping
@@ -89,4 +93,6 @@ dumping/rise-lite:
   method: rise_lite
   configs: [experiments/transport.yaml, experiments/methods/rise_lite.yaml, experiments/tasks/dumping.yaml]
   label: RISE-lite
-  evaluation: {levels: default, trials: 15}
+  # RISE's protocol (the paper's Table: the ensemble over all T_a steps; RISE's eval.py weighs a chunk
+  # exp(-0.01 * its age in steps), newer ones more: -0.04 a chunk at a prediction every 4 steps)
+  evaluation: {levels: default, trials: 15, ensemble_horizon: 20, ensemble_k: -0.04}

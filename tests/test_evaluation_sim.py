@@ -55,10 +55,13 @@ def test_cli_runs_an_evaluation(policy_folder: Path, tmp_path: Path, capsys: pyt
     level = next(iter(load_levels("default")))
     assert main(["evaluate", "--ckpt", str(policy_folder), "--task", "transport", "--trials", "1",
                  "--max_steps", "4", "--level_names", level, "--video", "false",
-                 "--precision", "bf16-mixed", "--out", str(tmp_path)]) == 0  # fmt: skip
+                 "--precision", "bf16-mixed", "--ensemble_horizon", "16", "--ensemble_k", "-0.04",
+                 "--out", str(tmp_path)]) == 0  # fmt: skip
     results = json.loads((tmp_path / "results.json").read_text())
     assert list(results["levels"]) == [level] and not (tmp_path / "videos").exists()
     assert results["settings"]["precision"] == "bf16-mixed"
+    rollout = results["settings"]["rollout"]
+    assert rollout["ensemble_horizon"] == 16 and rollout["ensemble_k"] == [-0.04] * 3  # RISE's protocol
     assert level in capsys.readouterr().out  # the summary table
 
 

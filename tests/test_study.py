@@ -73,6 +73,12 @@ def test_the_shipped_registry_loads_and_every_study_member_exists() -> None:
     assert (
         smoke.fingerprint == registry.member("transport/cage", registry.preset("smoke"), ("L0",)).fingerprint
     )
+    # RISE-lite is evaluated with RISE's ensemble (all T_a steps, newer chunks weighing more).
+    assert registry.experiments["transport/rise-lite"].ensemble == {
+        "ensemble_horizon": 20,
+        "ensemble_k": -0.04,
+    }
+    assert registry.experiments["transport/cage"].ensemble == {}
 
 
 ENTRY = "a:\n  task: transport\n  method: cage\n  configs: []\n"
@@ -90,6 +96,12 @@ ENTRY = "a:\n  task: transport\n  method: cage\n  configs: []\n"
         (ENTRY + "  lable: typo\n", "", "unknown field(s) ['lable']"),
         (ENTRY.replace("cage", "act"), "", "'act' is not one of"),
         (ENTRY, "s:\n  experiments: [b]\n  levels: [L0]\n", "unknown experiment(s) ['b']"),
+        (
+            ENTRY + "  evaluation: {ensemble_k: [0.1, 0.1]}\n",
+            "",
+            "field 'evaluation': k must be one float or 3",
+        ),
+        (ENTRY + "  evaluation: {ensemble_horizon: 0}\n", "", "field 'evaluation': horizon must be >= 1"),
     ],
 )
 def test_bad_registry_entries_are_one_clear_error(

@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from cage.constants import ENSEMBLE_HORIZON, INFERENCE_INTERVAL, InferencePrecision
+from cage.constants import ENSEMBLE_HORIZON, ENSEMBLE_K, INFERENCE_INTERVAL, EnsembleK, InferencePrecision
 from cage.evaluation.artifacts import level_video, refuse_to_replace, write_report
 from cage.evaluation.control import Policy, PostProcess
 from cage.evaluation.positions import check_positions, load_positions, positions_document
@@ -49,6 +49,7 @@ def evaluate(
     seed: int = 0,
     inference_interval: int = INFERENCE_INTERVAL,
     ensemble_horizon: int = ENSEMBLE_HORIZON,
+    ensemble_k: EnsembleK = ENSEMBLE_K,
     video: bool = True,
     device: str = "cpu",
     level_names: Sequence[str] | str | None = None,
@@ -71,6 +72,9 @@ def evaluate(
         inference_interval: control steps between two predictions (official: 4).
         ensemble_horizon: leading steps of each predicted chunk that enter the temporal ensemble (the
             paper: 12 for CAGE and DP, all T_a = 20 for RISE); capped at the policy's T_a.
+        ensemble_k: the ensemble's coefficients (translation, rotation, width), or one for all three: chunk
+            i, the oldest first, weighs exp(-k * i) (official CAGE: 0.05, 0.05, -0.1; RISE's exp(-0.01 *
+            age in steps) is -0.01 * inference_interval, favouring newer chunks).
         video: write a video of the first trial of every level.
         device: torch device of the policy.
         level_names: run only this level or these levels of the file (default: all, in file order).
@@ -96,7 +100,7 @@ def evaluate(
     """
     # Checked before the policy loads: a bad task, level or setting fails fast.
     setup = _SimSetup.make(task, levels, level_names, trials, positions, max_steps, inference_interval,
-                           ensemble_horizon)  # fmt: skip
+                           ensemble_horizon, ensemble_k)  # fmt: skip
     out = Path(out) if out is not None else Path("outputs") / "evaluation" / Path(policy_folder).name / task
     refuse_to_replace(out / "results.json", overwrite, "an evaluation report")
     from cage.policies import DiffusionPolicy
@@ -119,6 +123,7 @@ def evaluate_policy(
     seed: int = 0,
     inference_interval: int = INFERENCE_INTERVAL,
     ensemble_horizon: int = ENSEMBLE_HORIZON,
+    ensemble_k: EnsembleK = ENSEMBLE_K,
     video: bool = True,
     max_steps: int | None = None,
     image_size: int | None = None,
@@ -133,7 +138,7 @@ def evaluate_policy(
     weight copies.
     """
     setup = _SimSetup.make(task, levels, level_names, trials, None, max_steps, inference_interval,
-                           ensemble_horizon)  # fmt: skip
+                           ensemble_horizon, ensemble_k)  # fmt: skip
     was_training, own_precision = policy.training, policy.inference_precision
     switch = precision is not None and precision != own_precision  # else its bf16 copies stay as they are
     policy.eval()
@@ -165,7 +170,16 @@ class _SimSetup:
 
     @classmethod
     def make(
-        cls, task, levels, level_names, trials, positions, max_steps, inference_interval, ensemble_horizon
+        cls,
+        task,
+        levels,
+        level_names,
+        trials,
+        positions,
+        max_steps,
+        inference_interval,
+        ensemble_horizon,
+        ensemble_k=ENSEMBLE_K,
     ) -> _SimSetup:
         sim = _import_sim()
         if task not in sim.TASKS:
@@ -181,6 +195,7 @@ class _SimSetup:
             max_steps=spec.max_steps if max_steps is None else max_steps,
             inference_interval=inference_interval,
             ensemble_horizon=ensemble_horizon,
+            ensemble_k=(ensemble_k,) * 3 if isinstance(ensemble_k, (int, float)) else tuple(ensemble_k),
         )
         positions_file = None if positions is None else str(positions)
         return cls(sim, task, str(levels), level_table, spec, config, layouts, positions_file)

@@ -67,6 +67,7 @@ class RolloutConfig:
         if self.max_steps < 1:
             raise ValueError(f"max_steps must be >= 1, got {self.max_steps=}")
         check_schedule(self.inference_interval, self.ensemble_horizon)
+        TemporalEnsemble(self.ensemble_horizon, self.ensemble_k)  # refuses bad coefficients before a trial
         if self.video_stride < 1:
             raise ValueError(f"video_stride must be >= 1, got {self.video_stride=}")
 

@@ -16,7 +16,11 @@ from typing import Any
 
 import yaml
 
+from cage.constants import ENSEMBLE_HORIZON, ENSEMBLE_K
+from cage.evaluation.ensemble import TemporalEnsemble
+
 EXPERIMENTS_FILE, STUDIES_FILE, PRESETS_FILE = "experiments.yaml", "studies.yaml", "presets.yaml"
+ENSEMBLE_FIELDS = ("ensemble_horizon", "ensemble_k")  # an experiment's own temporal ensemble in evaluation
 METHODS = ("cage", "dp", "rise_lite")
 
 
@@ -35,6 +39,7 @@ class Experiment:
     label: str
     levels: str = "default"
     trials: int = 15
+    ensemble: Mapping[str, Any] = field(default_factory=dict)  # ensemble_horizon / ensemble_k for evaluate
 
 
 @dataclass(frozen=True)
@@ -117,6 +122,7 @@ class Registry:
             "episodes": preset.episodes, "image_size": preset.image_size,
             "levels_file": exp.levels, "levels": levels, "trials": trials, "max_steps": preset.max_steps,
         }  # fmt: skip
+        protocol.update(exp.ensemble)  # only where an experiment sets them: other fingerprints stay
         digest.update(json.dumps(protocol, sort_keys=True).encode())
         return Member(
             exp, configs, preset.args, trials, preset.max_steps, preset.video, digest.hexdigest()[:16]
@@ -211,7 +217,13 @@ def _experiment(name: str, fields: dict[str, Any], path: Path, project: Path) ->
     if fields["method"] not in METHODS:
         raise RegistryError(f"{where}, field 'method': {fields['method']!r} is not one of {list(METHODS)}")
     evaluation = fields.get("evaluation") or {}
-    _fields(evaluation, f"{where}, field 'evaluation'", set(), {"levels", "trials"})
+    _fields(evaluation, f"{where}, field 'evaluation'", set(), {"levels", "trials", *ENSEMBLE_FIELDS})
+    ensemble = {key: evaluation[key] for key in ENSEMBLE_FIELDS if key in evaluation}
+    horizon, k = ensemble.get("ensemble_horizon", ENSEMBLE_HORIZON), ensemble.get("ensemble_k", ENSEMBLE_K)
+    try:
+        TemporalEnsemble(int(horizon), k if isinstance(k, (int, float)) else tuple(k))
+    except (TypeError, ValueError) as exc:
+        raise RegistryError(f"{where}, field 'evaluation': {exc}") from None
     return Experiment(
         name=name,
         task=str(fields["task"]),
@@ -220,6 +232,7 @@ def _experiment(name: str, fields: dict[str, Any], path: Path, project: Path) ->
         label=str(fields.get("label", name)),
         levels=str(evaluation.get("levels", "default")),
         trials=int(evaluation.get("trials", 15)),
+        ensemble=ensemble,
     )
 
 

@@ -209,6 +209,7 @@ def _run_member(
             export, exp.task, levels=exp.levels, trials=member.trials, out=folder / "evaluation",
             level_names=list(study.levels), max_steps=member.max_steps, video=member.video,
             overwrite=True,  # a member run again (its last run failed) replaces its own report
+            **exp.ensemble,
         )  # fmt: skip
         tracking.log_evaluation(
             tracking.RunReference(uri, run_id),

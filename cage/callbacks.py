@@ -14,6 +14,7 @@ from lightning.pytorch.callbacks import Callback, ModelCheckpoint, WeightAveragi
 from lightning.pytorch.cli import SaveConfigCallback
 from lightning.pytorch.loggers import MLFlowLogger
 from lightning.pytorch.utilities import rank_zero_info
+from torch import nn
 
 from cage import tracking
 from cage.constants import ACTION, CONFIG_FILENAME, ENSEMBLE_HORIZON, InferencePrecision
@@ -54,6 +55,7 @@ class DiffusionEMA(WeightAveraging):
         self.power, self.inv_gamma = power, inv_gamma
         self.min_decay, self.max_decay = min_decay, max_decay
         super().__init__(device=device, use_buffers=True, multi_avg_fn=self._ema)
+        self._training_weights: dict[str, torch.Tensor] | None = None  # set at the end of training
 
     def setup(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
         if stage != "fit" or (self._device is not None and torch.device(self._device) != pl_module.device):
@@ -77,9 +79,34 @@ class DiffusionEMA(WeightAveraging):
                     copies[module_name]._parameters[name] = parameter
 
     def on_fit_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        self._training_weights = None
         # The average was copied before the policy's setup gave it its data's manifest (frame sizes).
         if self.averaged_module is not None and hasattr(pl_module, "data_manifest"):
             self.averaged_module.data_manifest = pl_module.data_manifest
+
+    def on_train_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        # The average now replaces the module's weights (for export), but a checkpoint is still written
+        # after this: Lightning runs ModelCheckpoint last, and it saves last.ckpt at the end when training
+        # stopped between two of its saves (max_time). Its current_model_state, what a resumed fit goes on
+        # from, must be the weights that trained: kept here (the frozen ones the average shares are as
+        # they were).
+        state = pl_module.state_dict(keep_vars=True)
+        frozen = {
+            name
+            for name, tensor in state.items()
+            if isinstance(tensor, nn.Parameter) and not tensor.requires_grad
+        }
+        self._training_weights = {
+            name: tensor if name in frozen else tensor.detach().clone() for name, tensor in state.items()
+        }
+        super().on_train_end(trainer, pl_module)
+
+    def on_save_checkpoint(
+        self, trainer: pl.Trainer, pl_module: pl.LightningModule, checkpoint: dict[str, Any]
+    ) -> None:
+        super().on_save_checkpoint(trainer, pl_module, checkpoint)
+        if self._training_weights is not None and "current_model_state" in checkpoint:
+            checkpoint["current_model_state"] = {k: v.detach() for k, v in self._training_weights.items()}
 
     def decay(self, step: int | torch.Tensor) -> torch.Tensor:
         """Decay applied at the update after ``step`` earlier averaged updates (DP's step counting)."""

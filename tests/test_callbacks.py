@@ -85,6 +85,33 @@ def test_the_average_shares_frozen_weights_and_averages_what_trains() -> None:
         assert torch.equal(dict(policy.named_parameters())[name].detach(), value), name
 
 
+def test_a_checkpoint_written_after_training_ends_holds_the_trained_weights_as_current() -> None:
+    """At the end of training the average replaces the module's weights, and ModelCheckpoint (run after
+    the EMA) may still write last.ckpt: its current_model_state, what a resumed fit goes on from, is the
+    weights that trained, its state_dict the average."""
+    policy = tiny_cage()
+    ema = DiffusionEMA()
+    ema.setup(None, policy, "fit")
+    ema.on_fit_start(SimpleNamespace(), policy)
+    for _ in range(3):
+        with torch.no_grad():
+            for parameter in policy.parameters():
+                if parameter.requires_grad:
+                    parameter.add_(torch.randn_like(parameter))
+        ema._average_model.update_parameters(policy)
+    trained = {k: v.clone() for k, v in policy.state_dict().items()}
+    average = {k: v.clone() for k, v in ema.averaged_module.state_dict().items()}
+    ema.on_train_end(None, policy)
+    assert all(torch.equal(policy.state_dict()[k], v) for k, v in average.items())  # exported: the average
+    checkpoint = {"state_dict": policy.state_dict()}
+    ema.on_save_checkpoint(None, policy, checkpoint)
+    moved = [k for k in trained if not torch.equal(trained[k], average[k])]
+    assert moved, "the average differs from the trained weights"
+    for key, value in trained.items():
+        assert torch.equal(checkpoint["current_model_state"][key], value), key
+        assert torch.equal(checkpoint["state_dict"][key], average[key]), key
+
+
 def test_bad_decay_bounds() -> None:
     with pytest.raises(ValueError, match="max_decay"):
         DiffusionEMA(max_decay=1.0)

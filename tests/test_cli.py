@@ -161,3 +161,10 @@ def test_no_import_circle_between_the_command_the_training_cli_and_the_studies()
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.split() == ["['cage.study']"]  # cage.cli (the dispatcher) is imported by nothing below it
+
+
+def test_a_fit_without_a_length_is_one_clear_error(synthetic_shards: Path, tmp_path: Path, capsys) -> None:
+    """The cosine schedule needs the number of steps: a fit bounded only by max_time has none."""
+    code = main(fit_args(synthetic_shards, "--trainer.max_epochs", "-1", "--trainer.max_time", "00:00:01:00",
+                         "--trainer.default_root_dir", str(tmp_path)))  # fmt: skip
+    assert code == 2 and "set trainer.max_epochs or trainer.max_steps" in capsys.readouterr().err

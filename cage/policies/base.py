@@ -9,6 +9,7 @@ A subclass says what it observes (`data_spec`), how it encodes observations and 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
@@ -399,7 +400,13 @@ class DiffusionPolicy(pl.LightningModule):
             p.device.type in ("cpu", "cuda") for group in param_groups for p in group["params"]
         )
         optimizer = torch.optim.AdamW(param_groups, lr=self.lr, betas=self.betas, fused=fused)
-        total_steps = max(int(self.trainer.estimated_stepping_batches), 1)
+        estimated = self.trainer.estimated_stepping_batches
+        if not math.isfinite(estimated):  # max_epochs -1 and max_steps -1 (a fit bounded by max_time only)
+            raise ValueError(
+                "the cosine schedule needs the fit's length: set trainer.max_epochs or trainer.max_steps "
+                "(a fit bounded only by trainer.max_time has none)"
+            )
+        total_steps = max(int(estimated), 1)
         scheduler = get_cosine_schedule_with_warmup(
             optimizer, min(self.warmup_steps, total_steps), total_steps
         )

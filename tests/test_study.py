@@ -18,6 +18,7 @@ import pytest
 
 from cage.cli import main
 from cage.study import RegistryError, StudyError, load_registry, run_study
+from cage.study.report import report_study
 from tests.conftest import ROOT, TINY
 
 SMOKE_ARGS = [
@@ -133,7 +134,7 @@ def test_study_list_shows_members_and_presets(capsys: pytest.CaptureFixture) -> 
 # Running, resuming, reporting ----------------------------------------------------------------------
 
 
-def test_study_resumes_and_refuses_a_changed_member_unless_forced(tmp_path: Path) -> None:
+def test_study_resumes_and_refuses_a_changed_member_unless_forced(tmp_path: Path, monkeypatch) -> None:
     from mlflow import MlflowClient
 
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
@@ -147,10 +148,22 @@ def test_study_resumes_and_refuses_a_changed_member_unless_forced(tmp_path: Path
     registry = tiny_registry(tmp_path, [*SMOKE_ARGS, "--model.init_args.lr=0.001"])
     with pytest.raises(StudyError, match="changed since they ran: transport/tiny.*--force"):
         run_study("tiny", "smoke", registry=registry, **common)
+    # A forced retrain that fails (here at once) leaves the finished run in place and in the report.
+    client = MlflowClient(uri)
+    with monkeypatch.context() as patch:
+        patch.setattr(
+            "cage.study.runner._run_member", lambda *args: (_ for _ in ()).throw(RuntimeError("oom"))
+        )
+        with pytest.raises(RuntimeError, match="oom"):
+            run_study("tiny", "smoke", registry=registry, force=True, **common)
+    assert client.get_run(first.run_id).data.tags["cage.status"] == "done"
+    report_study("tiny", "smoke", out=tmp_path / "out", tracking_uri=uri)
+    table = (tmp_path / "out" / "tiny" / "smoke" / "report" / "table.csv").read_text().splitlines()
+    assert len(table) == 1 + 2 * 3 and all(first.run_id in row for row in table[1:])
+
     (forced,) = run_study("tiny", "smoke", registry=registry, force=True, **common)
     assert forced.trained and forced.run_id != first.run_id
 
-    client = MlflowClient(uri)
     assert client.get_run(first.run_id).data.tags["cage.status"] == "superseded"
     assert client.get_run(forced.run_id).data.params["model/init_args/lr"] == "0.001"
     table = (tmp_path / "out" / "tiny" / "smoke" / "report" / "table.csv").read_text().splitlines()

@@ -45,7 +45,7 @@ def study_tables(client, experiment_id: str, parent) -> list[TaskTable]:
     members, levels, stage_filter = (
         [v for v in parent.data.tags.get(key, "").split(",") if v] for key in (MEMBERS, LEVELS, STAGES)
     )
-    runs = member_runs(client, experiment_id, parent.info.run_id)
+    runs = member_runs(client, experiment_id, parent.info.run_id, finished=True)
     tables: dict[str, TaskTable] = {}
     for member in members:
         run = runs.get(member)

@@ -1,8 +1,9 @@
 """`cage study run`: train and evaluate every member of a study as nested MLflow runs under one parent.
 
 Re-running resumes: a member whose last run finished (trained, evaluated, logged) with the same
-fingerprint is skipped; a member whose configs or protocol changed since is an error unless ``force``;
-an interrupted member is trained again (its old run is marked superseded).
+fingerprint is skipped; a member whose configs or protocol changed since is an error unless ``force``,
+and its finished run is marked superseded once the new one has finished (until then the report keeps it);
+an interrupted member is trained again (a run of it left RUNNING ends KILLED).
 """
 
 from __future__ import annotations
@@ -52,8 +53,9 @@ def find_parent(client, experiment_id: str, study: str, preset: str):
     return runs[0] if runs else None
 
 
-def member_runs(client, experiment_id: str, parent_id: str) -> dict[str, object]:
-    """Member name -> its newest run under ``parent_id`` that is not superseded."""
+def member_runs(client, experiment_id: str, parent_id: str, finished: bool = False) -> dict[str, object]:
+    """Member name -> its newest run under ``parent_id`` that is not superseded (``finished``: of those,
+    the newest that finished, trained, evaluated and logged: the one a report shows)."""
     runs = client.search_runs(
         [experiment_id],
         filter_string=f"tags.`mlflow.parentRunId` = '{parent_id}'",
@@ -63,6 +65,8 @@ def member_runs(client, experiment_id: str, parent_id: str) -> dict[str, object]
     newest: dict[str, object] = {}
     for run in runs:
         tags = run.data.tags
+        if finished and tags.get(STATUS) != DONE:
+            continue
         if tags.get(STATUS) != SUPERSEDED and tags.get(MEMBER) not in newest:
             newest[tags.get(MEMBER)] = run
     return newest
@@ -102,7 +106,7 @@ def run_study(
     )
 
     parent = find_parent(client, experiment_id, name, preset)
-    existing = member_runs(client, experiment_id, parent.info.run_id) if parent else {}
+    existing = member_runs(client, experiment_id, parent.info.run_id, finished=True) if parent else {}
     changed = [
         f"{m.experiment.name} (fingerprint {existing[m.experiment.name].data.tags.get(FINGERPRINT)}, "
         f"now {m.fingerprint})"
@@ -142,21 +146,35 @@ def run_study(
                         MemberOutcome(member.experiment.name, previous.info.run_id, trained=False)
                     )
                     continue
-            if previous is not None:
-                client.set_tag(previous.info.run_id, STATUS, SUPERSEDED)
+            _end_interrupted_runs(client, experiment_id, parent_id, member.experiment.name)
             run_id = _run_member(
                 client, uri, experiment_id, parent_id, study, chosen, member, Path(out), Path(data_root)
             )
+            if previous is not None:  # only now: until the new run is done, the report keeps the old one
+                client.set_tag(previous.info.run_id, STATUS, SUPERSEDED)
             outcomes.append(MemberOutcome(member.experiment.name, run_id, trained=True))
+        from cage.study.report import report_study
+
+        report_study(name, preset, out=out, tracking_uri=uri)
     except BaseException:
         client.set_terminated(parent_id, status="FAILED")
         raise
-
-    from cage.study.report import report_study
-
-    report_study(name, preset, out=out, tracking_uri=uri)
     client.set_terminated(parent_id, status="FINISHED")
     return outcomes
+
+
+def _end_interrupted_runs(client, experiment_id: str, parent_id: str, member: str) -> None:
+    """Runs of ``member`` still RUNNING before it trains again were cut off (killed, out of memory): a
+    study trains one member at a time, so none of them is live. They end KILLED, tagged failed."""
+    runs = client.search_runs(
+        [experiment_id],
+        filter_string=f"tags.`mlflow.parentRunId` = '{parent_id}' and attributes.status = 'RUNNING'",
+        max_results=10_000,
+    )
+    for run in runs:
+        if run.data.tags.get(MEMBER) == member:
+            client.set_tag(run.info.run_id, STATUS, "failed")
+            client.set_terminated(run.info.run_id, status="KILLED")
 
 
 def _run_member(

@@ -178,13 +178,24 @@ def flatten_params(config: Any, prefix: str = "") -> dict[str, str]:
     return flat
 
 
-def log_params(client, run_id: str, params: Mapping[str, str]) -> None:
-    """Log parameters with ``client`` in batches, values cut to MLflow's 6000 characters."""
+def log_params(client, run_id: str, params: Mapping[str, str]) -> dict[str, str]:
+    """Log parameters with ``client`` in batches, values cut to MLflow's 6000 characters.
+
+    MLflow's parameters cannot change: on a run that has some already (a fit resumed into its own run,
+    ``ckpt_path`` set, a longer ``max_epochs``), those keep their first values, and each value that differs
+    now is recorded as the tag ``cage.changed.<key>``. Returns those changed values.
+    """
     from mlflow.entities import Param
 
-    batch = [Param(k[:250], v[:6000]) for k, v in params.items()]
+    params = {k[:250]: v[:6000] for k, v in params.items()}
+    existing = client.get_run(run_id).data.params
+    changed = {k: v for k, v in params.items() if k in existing and existing[k] != v}
+    batch = [Param(k, v) for k, v in params.items() if k not in existing]
     for start in range(0, len(batch), 100):  # MLflow's limit per batch
         client.log_batch(run_id, params=batch[start : start + 100])
+    for key, value in changed.items():
+        client.set_tag(run_id, f"{TAG}changed.{key}", value[:5000])
+    return changed
 
 
 def manifest_sha256(manifest: Mapping[str, Any]) -> str:

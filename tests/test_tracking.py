@@ -267,3 +267,19 @@ def test_config_flattening_keeps_every_leaf() -> None:
         "trainer/callbacks/0/class_path": "A",
         "trainer/callbacks/0/init_args/x": "1",
     }
+
+
+def test_a_resumed_fit_logs_into_its_own_run_and_records_what_changed(tmp_path: Path) -> None:
+    """MLflow refuses to change a parameter: the config of a fit resumed into its run (ckpt_path set, a
+    longer max_epochs) keeps the first values and records the new ones as tags."""
+    client = MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    run_id = client.create_run(client.create_experiment("resume")).info.run_id
+    first = {"ckpt_path": "None", "trainer/max_epochs": "10", "model/init_args/lr": "0.0001"}
+    assert tracking.log_params(client, run_id, first) == {}
+    resumed = {**first, "ckpt_path": "runs/last.ckpt", "trainer/max_epochs": "20", "data/seed": "1"}
+    changed = tracking.log_params(client, run_id, resumed)
+    assert changed == {"ckpt_path": "runs/last.ckpt", "trainer/max_epochs": "20"}
+    run = client.get_run(run_id)
+    assert run.data.params == {**first, "data/seed": "1"}
+    assert run.data.tags["cage.changed.ckpt_path"] == "runs/last.ckpt"
+    assert run.data.tags["cage.changed.trainer/max_epochs"] == "20"

@@ -80,6 +80,24 @@ def test_the_shipped_registry_loads_and_every_study_member_exists() -> None:
         "ensemble_k": -0.04,
     }
     assert registry.experiments["transport/cage"].ensemble == {}
+    # The paper preset selects checkpoints by closed-loop success in each experiment's own task.
+    paper = registry.preset("paper")
+    assert registry.member("dumping/cage", paper, ("L0",)).configs[-1].name == "closed_loop_dumping.yaml"
+    assert registry.member("transport/cage", paper, ("L0",)).configs[-1].name == "closed_loop.yaml"
+
+
+def test_a_preset_selecting_by_another_tasks_success_is_refused(tmp_path: Path) -> None:
+    selection = ROOT / "experiments" / "selection" / "closed_loop.yaml"  # Transport's
+    folder = write_registry(
+        tmp_path,
+        f"dumping/tiny:\n  task: dumping\n  method: cage\n  configs: [{TINY}]\n",
+        "",
+        f"paper:\n  configs: {{cage: [{selection}]}}\n",
+    )
+    registry = load_registry(folder)
+    message = r"preset 'paper' selects checkpoints of .*'dumping/tiny' \(task dumping\) by .* in transport"
+    with pytest.raises(RegistryError, match=message):
+        registry.member("dumping/tiny", registry.preset("paper"), ("L0",))
 
 
 ENTRY = "a:\n  task: transport\n  method: cage\n  configs: []\n"

@@ -49,6 +49,7 @@ class Preset:
     name: str
     description: str
     configs: Mapping[str, tuple[Path, ...]]
+    task_configs: Mapping[str, tuple[Path, ...]] = field(default_factory=dict)  # after configs, per task
     args: tuple[str, ...] = ()
     episodes: int = 50
     image_size: int = 224
@@ -111,7 +112,14 @@ class Registry:
                 f"method {exp.method!r} "
                 f"(needed by experiment {exp.name!r})"
             )
-        configs = (*exp.configs, *preset.configs[exp.method])
+        configs = (*exp.configs, *preset.configs[exp.method], *preset.task_configs.get(exp.task, ()))
+        selected_by = _closed_loop_task(configs)
+        if selected_by not in (None, exp.task):
+            raise RegistryError(
+                f"{self.root / PRESETS_FILE}: preset {preset.name!r} selects checkpoints of experiment "
+                f"{exp.name!r} (task {exp.task}) by closed-loop success in {selected_by}: give the preset a "
+                f"selection config for {exp.task} under task_configs"
+            )
         trials = preset.trials if preset.trials is not None else exp.trials
         digest = hashlib.sha256()
         for path in configs:
@@ -127,6 +135,22 @@ class Registry:
         return Member(
             exp, configs, preset.args, trials, preset.max_steps, preset.video, digest.hexdigest()[:16]
         )
+
+
+def _closed_loop_task(configs: tuple[Path, ...]) -> str | None:
+    """The task whose closed-loop success `ClosedLoopSuccess` selects checkpoints by in a composed config
+    stack (the last config that sets ``trainer.callbacks`` holds the list); None without one."""
+    task = None
+    for path in configs:
+        callbacks = ((yaml.safe_load(path.read_text()) or {}).get("trainer") or {}).get("callbacks")
+        if callbacks is None:
+            continue
+        task = None
+        for callback in callbacks if isinstance(callbacks, list) else []:
+            class_path = str(callback.get("class_path", "")) if isinstance(callback, dict) else ""
+            if class_path.endswith("ClosedLoopSuccess"):
+                task = (callback.get("init_args") or {}).get("task")
+    return task
 
 
 def default_registry_dir() -> Path:
@@ -238,7 +262,7 @@ def _experiment(name: str, fields: dict[str, Any], path: Path, project: Path) ->
 
 def _preset(name: str, fields: dict[str, Any], path: Path, project: Path) -> Preset:
     where = f"{path}: preset {name!r}"
-    _fields(fields, where, {"configs"}, {"description", "args", "data", "evaluation"})
+    _fields(fields, where, {"configs"}, {"description", "task_configs", "args", "data", "evaluation"})
     configs = fields["configs"] or {}
     unknown = set(configs) - set(METHODS)
     if unknown:
@@ -253,6 +277,10 @@ def _preset(name: str, fields: dict[str, Any], path: Path, project: Path) -> Pre
         name=name,
         description=str(fields.get("description", "")),
         configs={m: _config_paths(p, f"{where}, field 'configs.{m}'", project) for m, p in configs.items()},
+        task_configs={
+            t: _config_paths(p, f"{where}, field 'task_configs.{t}'", project)
+            for t, p in (fields.get("task_configs") or {}).items()
+        },
         args=tuple(str(a) for a in fields.get("args") or ()),
         episodes=int(data.get("episodes", 50)),
         image_size=int(data.get("image_size", 224)),

@@ -3,17 +3,40 @@
 from __future__ import annotations
 
 import contextlib
+import functools
 import io
 import os
 import re
 import shutil
 import sys
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from tqdm.auto import tqdm
+
+_Fn = TypeVar("_Fn", bound=Callable[..., Any])
+
+
+def float32_math(fn: _Fn) -> _Fn:
+    """Run ``fn`` (geometry: poses, points) in float32 inside an autocast region too, where a matrix
+    product runs in bf16 and rounds metres to a few millimetres (0.8123 m -> 0.8125 m): the validation
+    errors of a bf16-mixed fit, a spatially augmented RISE-lite chunk. The device is the first tensor
+    argument's (positional, then keyword)."""
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        import torch  # here: cage.utils stays importable without loading torch
+
+        tensor = next((a for a in (*args, *kwargs.values()) if isinstance(a, torch.Tensor)), None)
+        device = tensor.device.type if tensor is not None else "cpu"
+        if device not in ("cpu", "cuda") or not torch.is_autocast_enabled(device):
+            return fn(*args, **kwargs)
+        with torch.autocast(device, enabled=False):
+            return fn(*args, **kwargs)
+
+    return wrapper  # type: ignore[return-value]
 
 
 def write_atomic(path: Path, data: bytes) -> None:
@@ -25,6 +48,15 @@ def write_atomic(path: Path, data: bytes) -> None:
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def refuse_to_replace(path: Path, overwrite: bool, what: str) -> None:
+    """Raise, before any work, when ``path`` (a report's last file) exists and ``overwrite`` is not set."""
+    if path.exists() and not overwrite:
+        raise FileExistsError(
+            f"{path.parent} already holds {what} ({path.name}); pass --overwrite true to replace it, or "
+            "another --out"
+        )
 
 
 def figure_png(figure: Any, dpi: int = 120) -> bytes:

@@ -7,6 +7,7 @@ import torch
 
 from cage.data.actions import (
     ActionCodec,
+    change_frame,
     invert_pose,
     matrix_to_pose10,
     matrix_to_rot6d,
@@ -68,6 +69,33 @@ def test_codec_round_trip(representation):
     encoded = codec.encode(poses, reference)
     assert encoded.shape == poses.shape
     assert torch.allclose(codec.decode(encoded, reference), poses, atol=1e-5)
+
+
+@pytest.mark.parametrize("representation", ["relative", "absolute"])
+def test_pose_math_stays_float32_inside_a_bf16_autocast_region(representation):
+    """Validation under a bf16-mixed trainer decodes in autocast: its errors must not round to ~4 mm."""
+    generator = torch.Generator().manual_seed(9)
+    codec = ActionCodec(representation, LOW, HIGH, WIDTH_MAX)
+    poses = random_poses((4, 20), generator)
+    reference, _ = pose10_to_matrix(random_poses((4,), generator))
+    transform, _ = pose10_to_matrix(random_poses((4,), generator))
+    expected = (
+        codec.encode(poses, reference),
+        codec.decode(poses, reference),
+        change_frame(transform, poses),
+        invert_pose(reference),
+    )
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        inside = (
+            codec.encode(poses, reference),
+            codec.decode(poses, reference),
+            change_frame(transform, poses),
+            invert_pose(reference),
+        )
+        assert torch.is_autocast_enabled("cpu")  # the caller's region goes on after
+    for got, want in zip(inside, expected, strict=True):
+        assert got.dtype == torch.float32
+        torch.testing.assert_close(got, want, atol=1e-6, rtol=0)
 
 
 def test_relative_encoding_of_the_reference_is_the_identity():

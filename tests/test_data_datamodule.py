@@ -423,6 +423,13 @@ def test_augmentation_after_the_transfer_gives_the_loaders_batches(shard_dir):
     )
     with pytest.raises(ValueError, match="one seed per sample: 1 seeds"):
         on_device.train_set.augmenter.augment_batch(pairs[0][0][IMAGES], [0])
+    # The colour jitter's probability (RISE-lite's 0.2): never jittered at 0, jittered alike at 1.
+    never = make_datamodule(shard_dir, val_episodes=0, color_jitter=True, color_jitter_p=0.0)
+    for p, n in zip(plain, never.train_dataloader(), strict=True):
+        assert torch.equal(p[IMAGES]["fixed"], n[IMAGES]["fixed"])
+    assert make_datamodule(shard_dir, color_jitter_p=0.2).train_set.augmenter.color.p == 0.2
+    with pytest.raises(ValueError, match="color_jitter_p is a probability"):
+        DemoDataModule(str(shard_dir), color_jitter_p=1.5)
     # "auto" hands the augmentation to the device when the Trainer trains on a GPU (its root device).
     assert not make_datamodule(shard_dir, device="cuda:0", augment_on="auto").train_set.augment_in_loader
     assert make_datamodule(shard_dir, device="cuda:0", augment_on="loader").train_set.augment_in_loader

@@ -268,7 +268,7 @@ class CameraFramePolicy(RecordingPolicy):
     """RISE-lite's layout: its codec's box in the fixed camera's frame; it commands x = 0.7 m."""
 
     data_spec = SimpleNamespace(depth_cameras=(), action_frame="fixed")
-    action_codec = ActionCodec("absolute", (-0.5, -0.5, 0.0), (0.5, 0.5, 1.0))  # rise_lite.yaml's box
+    action_codec = ActionCodec("absolute", (-0.5, -0.5, 0.0), (0.5, 0.5, 1.0))  # RISE's TRANS_MIN/MAX
     data_manifest = {
         "stats": {
             "proprio": {"min": [0.32, -0.25, 0.02] + [0.0] * 7, "max": [0.74, 0.27, 0.30] + [0.08] * 7},

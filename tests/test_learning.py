@@ -129,6 +129,10 @@ POLICIES: dict[str, tuple[Callable[[], DiffusionPolicy], int, int]] = {
             ff_dim=64,
             dropout=0.0,
             unet_kernel_size=3,
+            # Fitting the demonstrations themselves: RISE's spatial augmentation (+-0.2 m, +-30 degrees)
+            # would move them across this tiny scene, whose crop is the demonstrations' own box.
+            spatial_translation=0.0,
+            spatial_rotation=0.0,
         ),
         1200,
         2 * IMAGE_SIZE,

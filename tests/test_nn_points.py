@@ -10,7 +10,7 @@ from cage.data.augment import eval_crop_source_pixels, eval_transform
 from cage.data.sources.synthetic import synthetic_episodes
 from cage.nn.detr import ReadoutTransformer
 from cage.nn.embeddings import sinusoidal_position_encoding_3d
-from cage.nn.points import PointCloudEncoder, backproject_depth
+from cage.nn.points import PointCloudEncoder, backproject_depth, random_rigid_motions
 
 TINY_ENCODER = dict(out_dim=16, strides=(4, 2, 2, 2), channels=(8, 8, 16, 16), stem_channels=(8, 8))
 
@@ -84,6 +84,63 @@ def test_tokens_ignore_point_order_and_points_outside_the_workspace() -> None:
         torch.cat([valid, junk_valid], 1),
     )
     torch.testing.assert_close(padded.features, reference.features)
+
+
+def test_an_uncropped_cloud_keeps_its_points_outside_the_box_in_their_own_cells() -> None:
+    """A cloud cropped before it was moved (spatial augmentation) is voxelized on a grid grown to hold it."""
+    torch.manual_seed(0)
+    encoder = PointCloudEncoder(**TINY_ENCODER)
+    # Blobs at the centres of 16 cm token cells (the box's grid from (-0.5, -0.5, 0)).
+    inside = blob([0.06, 0.06, 0.56], 100, spread=0.005, seed=1)
+    below = [
+        blob([0.06, 0.06, -0.08], 60, spread=0.005, seed=2),
+        blob([0.06, 0.06, -0.40], 40, spread=0.005, seed=3),
+    ]
+    xyz = torch.cat([inside, *below])[None]
+    rgb, valid = torch.randn_like(xyz), torch.ones(1, xyz.shape[1], dtype=torch.bool)
+    cropped = encoder(xyz, rgb, valid)
+    assert (~cropped.padding_mask).sum() == 1
+    tokens = encoder(xyz, rgb, valid, crop=False)
+    # Three tokens at the three blobs, the two below the box apart (not merged into its bottom cells).
+    assert (~tokens.padding_mask).sum() == 3
+    for position, cluster in zip(tokens.positions[0], [inside, *below], strict=True):
+        assert (position - cluster.mean(0)).norm() < 0.02
+    # Inside the box, not cropping changes nothing: the grid is the box's.
+    inside_only = encoder(inside[None], rgb[:, :100], valid[:, :100], crop=False)
+    torch.testing.assert_close(
+        inside_only.features, encoder(inside[None], rgb[:, :100], valid[:, :100]).features
+    )
+
+
+def test_random_rigid_motions_rotate_about_the_centre_within_the_ranges() -> None:
+    centres = torch.randn(256, 3)
+    motions = random_rigid_motions(centres, 0.2, 30.0, torch.Generator().manual_seed(0))
+    rotation = motions[:, :3, :3]
+    torch.testing.assert_close(
+        rotation @ rotation.transpose(1, 2), torch.eye(3).expand(256, 3, 3), atol=1e-5, rtol=0
+    )
+    torch.testing.assert_close(torch.linalg.det(rotation), torch.ones(256), atol=1e-5, rtol=0)
+    torch.testing.assert_close(motions[:, 3], torch.tensor([0.0, 0.0, 0.0, 1.0]).expand(256, 4))
+    # The centre only shifts, by at most 0.2 m per axis, and the shifts fill the range.
+    shift = (motions[:, :3, :3] @ centres[..., None])[..., 0] + motions[:, :3, 3] - centres
+    assert shift.abs().max() <= 0.2 + 1e-5 and shift.abs().max() > 0.18
+    # R = Rz Ry Rx with each angle in [-30, 30] degrees, filling the range.
+    angles = torch.stack(
+        [
+            torch.atan2(rotation[:, 2, 1], rotation[:, 2, 2]),
+            torch.asin(-rotation[:, 2, 0]),
+            torch.atan2(rotation[:, 1, 0], rotation[:, 0, 0]),
+        ],
+        -1,
+    ).rad2deg()
+    assert angles.abs().max() <= 30.0 + 1e-3 and (angles.abs().amax(0) > 27.0).all()
+    # Seeded: the same draws; zero ranges: identities.
+    torch.testing.assert_close(
+        random_rigid_motions(centres, 0.2, 30.0, torch.Generator().manual_seed(0)), motions
+    )
+    torch.testing.assert_close(random_rigid_motions(centres, 0.0, 0.0), torch.eye(4).expand(256, 4, 4))
+    with pytest.raises(ValueError, match="ranges"):
+        random_rigid_motions(centres, -0.1, 30.0)
 
 
 def test_batches_pad_and_an_empty_cloud_reads_out_without_nan() -> None:

@@ -11,10 +11,11 @@ import torch
 from einops import rearrange
 
 from cage import constants as K
-from cage.data.actions import change_frame, matrix_to_pose10
+from cage.data.actions import change_frame, invert_pose, matrix_to_pose10, pose10_to_matrix
 from cage.data.sources.synthetic import synthetic_episodes
 from cage.nn import ConvNetEncoder, ResNetEncoder
 from cage.policies import CAGE, DP, DiffusionPolicy, RISELite
+from cage.policies.rise_lite import MOVED_CLOUD
 from tests.test_policy_cage import batch_for, tiny_cage
 
 TINY_DP = dict(image_size=56, resize_size=64, resnet="resnet18", feature_dim=16, unet_down_dims=(16, 32, 64))
@@ -143,6 +144,60 @@ def test_export_round_trip_keeps_weights_and_calibration(cls: type, tmp_path: Pa
     expected = policy.sample_actions(batch)
     torch.manual_seed(1)
     torch.testing.assert_close(loaded.sample_actions(batch), expected)
+
+
+def test_rise_lite_moves_the_cloud_and_the_actions_together_in_training(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """RISE's spatial augmentation: one rigid motion of a sample's cropped cloud and its action chunk."""
+    torch.manual_seed(0)
+    policy = RISELite(**TINY_RISE)
+    policy.action_codec.set_bounds([-0.7, -0.7, -0.2], [0.7, 0.7, 1.2], 0.11)
+    batch, _ = rise_batch()
+    poses = policy.action_codec.decode(batch[K.ACTION] * 0.5)  # camera-frame chunks inside the box
+    batch[K.ACTION] = policy.action_codec.encode(poses)
+    xyz, _, measured = policy.point_cloud(batch)
+    moved = policy.move_spatially(batch, generator=torch.Generator().manual_seed(3))
+    moved_xyz, _, kept = moved[MOVED_CLOUD]
+    moved_poses = policy.action_codec.decode(moved[K.ACTION])
+    # The crop is made before the motion: the same points, wherever they go.
+    torch.testing.assert_close(kept, measured & policy.point_encoder.in_workspace(xyz))
+    assert not torch.allclose(moved_poses[..., :3], poses[..., :3], atol=1e-2)
+    torch.testing.assert_close(moved_poses[..., 9], poses[..., 9])  # the gripper width stays
+    # The cloud seen from each action's gripper frame is unchanged: cloud and actions moved alike.
+    for sample in range(2):
+        points, moved_points = xyz[sample, kept[sample]][:50], moved_xyz[sample, kept[sample]][:50]
+        frame, _ = pose10_to_matrix(poses[sample])  # (T, 4, 4)
+        moved_frame, _ = pose10_to_matrix(moved_poses[sample])
+        in_gripper = invert_pose(frame)[:, None, :3, :3] @ (points - frame[:, None, :3, 3])[..., None]
+        moved_in_gripper = (
+            invert_pose(moved_frame)[:, None, :3, :3]
+            @ (moved_points - moved_frame[:, None, :3, 3])[..., None]
+        )
+        torch.testing.assert_close(moved_in_gripper, in_gripper, atol=1e-4, rtol=0)
+        # About the centroid of the crop: it only shifts, by at most 0.2 m per axis.
+        shift = moved_xyz[sample, kept[sample]].mean(0) - xyz[sample, kept[sample]].mean(0)
+        assert shift.abs().max() <= 0.2 + 1e-4
+    # Metres stay float32 in a bf16-mixed fit's autocast region.
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        under = policy.move_spatially(batch, generator=torch.Generator().manual_seed(3))
+    torch.testing.assert_close(under[K.ACTION], moved[K.ACTION], atol=1e-5, rtol=0)
+    torch.testing.assert_close(under[MOVED_CLOUD][0], moved_xyz, atol=1e-5, rtol=0)
+    # A pixel without a finite depth is no point of the cloud and leaves the motion finite.
+    batch[K.DEPTH]["fixed"][:, :, 20, 20] = float("nan")
+    assert torch.isfinite(policy.move_spatially(batch)[K.ACTION]).all()
+    # Only a training loss sees it: not validation's, and not with both ranges 0.
+    calls = []
+    monkeypatch.setattr(policy, "move_spatially", lambda b: calls.append(1) or b)
+    policy.train().compute_loss(batch)
+    policy.eval().compute_loss(batch)
+    assert calls == [1]
+    policy.train()
+    policy.spatial_translation = policy.spatial_rotation = 0.0
+    policy.compute_loss(batch)
+    assert calls == [1]
+    with pytest.raises(ValueError, match="spatial augmentation"):
+        RISELite(**TINY_RISE, spatial_rotation=-1.0)
 
 
 def test_rise_lite_refuses_geometric_augmentation_of_its_camera() -> None:

@@ -19,6 +19,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from cage.constants import ACTION_DIM
+from cage.utils import float32_math
 
 # Workspace bounds of the official CAGE code (utils/constants.py), used when nothing else is known.
 DEFAULT_WORKSPACE_LOW = (0.0, -0.5, 0.0)
@@ -57,6 +58,7 @@ def matrix_to_pose10(pose: torch.Tensor, width: torch.Tensor) -> torch.Tensor:
     return torch.cat([pose[..., :3, 3], matrix_to_rot6d(pose[..., :3, :3]), width[..., None]], dim=-1)
 
 
+@float32_math
 def invert_pose(pose: torch.Tensor) -> torch.Tensor:
     """Inverse of rigid transforms (..., 4, 4), without a general matrix inverse."""
     rotation_t = pose[..., :3, :3].transpose(-1, -2)
@@ -67,6 +69,7 @@ def invert_pose(pose: torch.Tensor) -> torch.Tensor:
     return inverse
 
 
+@float32_math
 def change_frame(transform: torch.Tensor, pose10: torch.Tensor) -> torch.Tensor:
     """Express poses in another frame: ``transform @ pose`` for each, the gripper width unchanged.
 
@@ -197,6 +200,7 @@ class ActionCodec(nn.Module):
         """Whether poses are encoded relative to a reference (which encode and decode then need)."""
         return self.representation != "absolute"
 
+    @float32_math
     def encode(self, pose10: torch.Tensor, reference: torch.Tensor | None = None) -> torch.Tensor:
         """Robot-frame poses -> normalized.
 
@@ -222,6 +226,7 @@ class ActionCodec(nn.Module):
             xyz = xyz * self._scale()
         return torch.cat([xyz, matrix_to_rot6d(relative[..., :3, :3]), width[..., None]], dim=-1)
 
+    @float32_math
     def decode(self, normalized: torch.Tensor, reference: torch.Tensor | None = None) -> torch.Tensor:
         """Normalized -> robot-frame poses; the inverse of `encode`.
 

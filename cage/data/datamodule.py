@@ -87,6 +87,7 @@ class DemoDataModule(L.LightningDataModule):
         frame_filter_thresholds: (translation m, rotation rad, width m) of which a frame must exceed one
             since the last kept frame to be kept; the official 5 mm, pi / 24, 5 mm.
         color_jitter: colour-jitter training images (one draw per sample, shared by cameras and frames).
+        color_jitter_p: the probability that a sample is colour-jittered (CAGE's official 0.8; RISE's 0.2).
         hue_jitter: the colour jitter's hue range (official: 0.1). 0 skips its RGB-HSV round trip, over
             half of the loader's time on 2 CPU cores.
         geometric_augmentation: random perspective + resized crop on ``geometric_cameras`` in training.
@@ -123,6 +124,7 @@ class DemoDataModule(L.LightningDataModule):
         filter_frames: bool = False,
         frame_filter_thresholds: tuple[float, float, float] = (0.005, math.pi / 24, 0.005),
         color_jitter: bool = True,
+        color_jitter_p: float = 0.8,
         hue_jitter: float = 0.1,
         geometric_augmentation: bool = False,
         geometric_cameras: Sequence[str] = ("fixed",),
@@ -147,6 +149,8 @@ class DemoDataModule(L.LightningDataModule):
                 "frame_filter_thresholds must be 3 values >= 0 (translation m, rotation rad, width m), got "
                 f"{frame_filter_thresholds}"
             )
+        if not 0.0 <= color_jitter_p <= 1.0:
+            raise ValueError(f"color_jitter_p is a probability, got {color_jitter_p=}")
         if augment_on not in ("auto", "loader", "device"):
             raise ValueError(f"augment_on must be 'auto', 'loader' or 'device', got {augment_on!r}")
         if cache_decoded and num_workers:
@@ -161,7 +165,7 @@ class DemoDataModule(L.LightningDataModule):
         self.shards = shards
         self.batch_size, self.num_workers, self.val_episodes = batch_size, num_workers, val_episodes
         self.filter_frames, self.frame_filter_thresholds = filter_frames, tuple(frame_filter_thresholds)
-        self.color_jitter, self.hue_jitter = color_jitter, hue_jitter
+        self.color_jitter, self.color_jitter_p, self.hue_jitter = color_jitter, color_jitter_p, hue_jitter
         self.geometric_augmentation = geometric_augmentation
         self.geometric_cameras = tuple(geometric_cameras)
         self.augment_on = augment_on
@@ -213,6 +217,7 @@ class DemoDataModule(L.LightningDataModule):
             spec.image_size,
             color_jitter=self.color_jitter,
             hue=self.hue_jitter,
+            jitter_p=self.color_jitter_p,
             geometric_cameras=self.geometric_cameras if self.geometric_augmentation else (),
         )
         self.train_set = WindowStream(

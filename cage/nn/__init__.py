@@ -9,7 +9,7 @@ from cage.nn.convnet import ConvNetEncoder, conv_trunk
 from cage.nn.detr import ReadoutTransformer
 from cage.nn.embeddings import DiffusionStepEmbedding, sinusoidal_position_encoding_3d, timestep_embedding
 from cage.nn.perceiver import CausalObservationPerceiver, TokenAverage
-from cage.nn.points import PointCloudEncoder, PointTokens, backproject_depth
+from cage.nn.points import PointCloudEncoder, PointTokens, backproject_depth, random_rigid_motions
 from cage.nn.resnet import KeypointEncoder, ResNetEncoder, SpatialSoftmax, resnet_trunk
 from cage.nn.unet1d import AttnUnet1D, ConditionalUnet1D
 
@@ -33,6 +33,7 @@ __all__ = [
     "TransformerBlock",
     "backproject_depth",
     "conv_trunk",
+    "random_rigid_motions",
     "resnet_trunk",
     "sinusoidal_position_encoding_3d",
     "timestep_embedding",

@@ -14,6 +14,7 @@ a total stride of 32, so that one token covers a ~16 cm cell. Here the same geom
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import NamedTuple
 
@@ -21,11 +22,13 @@ import torch
 from torch import nn
 
 from cage.nn.embeddings import sinusoidal_position_encoding_3d
+from cage.utils import float32_math
 
 # RISE's positional encoding covers [-max_pos / 2, max_pos / 2) voxels (+-2 m at 5 mm) around the camera.
 RISE_MAX_POSITION = 800
 
 
+@float32_math
 def backproject_depth(
     depth: torch.Tensor, intrinsics: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor
 ) -> torch.Tensor:
@@ -53,6 +56,52 @@ def backproject_depth(
     pixels = torch.stack([u, v, torch.ones_like(u)], dim=-1)  # (S_r, S_c, 3)
     rays = torch.einsum("bij,rcj->brci", torch.linalg.inv(intrinsics.float()), pixels)
     return rays * z[..., None]
+
+
+@float32_math
+def random_rigid_motions(
+    centres: torch.Tensor,
+    max_translation: float,
+    max_rotation: float,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
+    """RISE's spatial augmentation: a random rigid motion per cloud, a rotation about a centre and a shift.
+
+    Args:
+        centres: (B, 3) the point each rotation is about (RISE: the centroid of the cropped cloud).
+        max_translation: metres; the shift is uniform in [-max, max] on each axis (RISE: 0.2).
+        max_rotation: degrees; the angles about x, y and z are uniform in [-max, max], composed
+            ``R = Rz Ry Rx`` (RISE: 30).
+        generator: a CPU generator to draw from; None: torch's default one.
+
+    Returns:
+        (B, 4, 4) transforms ``p -> R (p - c) + c + t``, on the centres' device.
+    """
+    if max_translation < 0 or max_rotation < 0:
+        raise ValueError(f"need ranges >= 0, got {max_translation=} {max_rotation=}")
+    # Drawn on the CPU: the same draws on every device.
+    draws = torch.rand(centres.shape[0], 6, generator=generator).to(centres.device) * 2 - 1
+    shift = draws[:, :3] * max_translation
+    angles = torch.deg2rad(draws[:, 3:] * max_rotation)
+    cos, sin = angles.cos(), angles.sin()
+    one, zero = torch.ones_like(cos[:, 0]), torch.zeros_like(cos[:, 0])
+
+    def about(axis: int, c: torch.Tensor, s: torch.Tensor) -> torch.Tensor:  # (B, 3, 3)
+        rows = {
+            0: [[one, zero, zero], [zero, c, -s], [zero, s, c]],
+            1: [[c, zero, s], [zero, one, zero], [-s, zero, c]],
+            2: [[c, -s, zero], [s, c, zero], [zero, zero, one]],
+        }[axis]
+        return torch.stack([torch.stack(row, -1) for row in rows], -2)
+
+    rotation = (
+        about(2, cos[:, 2], sin[:, 2]) @ about(1, cos[:, 1], sin[:, 1]) @ about(0, cos[:, 0], sin[:, 0])
+    )
+    centres = centres.float()
+    motion = torch.eye(4, device=centres.device).repeat(centres.shape[0], 1, 1)
+    motion[:, :3, :3] = rotation
+    motion[:, :3, 3] = centres + shift - torch.einsum("bij,bj->bi", rotation, centres)
+    return motion
 
 
 class PointTokens(NamedTuple):
@@ -179,28 +228,38 @@ class PointCloudEncoder(nn.Module):
         self.out_proj = nn.Linear(channels[-1], out_dim)  # RISE: the final 1x1 conv 512 -> 512
         self.out_dim = out_dim
 
-    def forward(self, xyz: torch.Tensor, rgb: torch.Tensor, valid: torch.Tensor) -> PointTokens:
+    def in_workspace(self, xyz: torch.Tensor) -> torch.Tensor:
+        """(..., 3) points -> (...) bool: inside the workspace box (RISE crops the voxel centroids instead:
+        nearly the same points)."""
+        return (xyz >= self.workspace_low).all(-1) & (xyz < self.workspace_high).all(-1)
+
+    def forward(
+        self, xyz: torch.Tensor, rgb: torch.Tensor, valid: torch.Tensor, crop: bool = True
+    ) -> PointTokens:
         """Tokenize a batch of clouds.
 
         Args:
             xyz: (B, P, 3) points in metres.
             rgb: (B, P, 3) ImageNet-normalized colours.
             valid: (B, P) bool, False for points without a measurement.
+            crop: drop the points outside the workspace box. False for a cloud cropped before it was moved
+                (RISE's spatial augmentation: `random_rigid_motions`), whose points may lie outside.
 
         Returns:
             `PointTokens` with N = the largest token count in the batch (at most ``max_tokens``).
         """
         num_clouds = xyz.shape[0]
-        low, high = self.workspace_low, self.workspace_high
-        # 1. Crop to the workspace box (RISE crops the voxel centroids instead: nearly the same points).
+        # 1. Crop to the workspace box.
         xyz = xyz.float()
-        keep = valid & torch.isfinite(xyz).all(-1) & (xyz >= low).all(-1) & (xyz < high).all(-1)
+        keep = valid & torch.isfinite(xyz).all(-1)
+        if crop:
+            keep &= self.in_workspace(xyz)
         batch, point = keep.nonzero(as_tuple=True)
         points, colours = xyz[batch, point], rgb[batch, point].float()  # (K, 3)
 
-        # 2. Voxels: floor on the box-relative coordinates. RISE truncates xyz / voxel towards zero, which
+        # 2. Voxels: floor on the grid-relative coordinates. RISE truncates xyz / voxel towards zero, which
         #    makes the voxels around each axis's zero twice as wide; box-aligned floors avoid that.
-        grid = torch.ceil((high - low) / self.voxel_size).long()
+        low, grid = self._voxel_grid(points)
         coords = ((points - low) / self.voxel_size).floor().long().clamp(min=0)
         coords = torch.minimum(coords, grid - 1)
         voxel_of, first = _group(batch, coords, grid)
@@ -227,6 +286,20 @@ class PointCloudEncoder(nn.Module):
 
         # 4. Tokens: the most populated cells of each cloud, padded to the batch's largest count.
         return self._tokens(cells, self.out_proj(features), num_clouds, len(points))
+
+    def _voxel_grid(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Lower corner (3,) and extent in voxels (3,) of the grid the (K, 3) points are voxelized on.
+
+        The workspace box, grown by whole token cells on the sides where points lie outside it (an uncropped,
+        moved cloud), so that every level's cells partition space as they do inside the box.
+        """
+        low, high = self.workspace_low, self.workspace_high
+        if len(points):
+            token_cell = self.voxel_size * math.prod(self.strides)
+            below = torch.ceil((low - points.min(0).values) / token_cell).clamp(min=0)
+            above = torch.ceil((points.max(0).values - high) / token_cell).clamp(min=0)
+            low, high = low - below * token_cell, high + above * token_cell
+        return low, torch.ceil((high - low) / self.voxel_size).long()
 
     def _tokens(self, cells: _Cells, features: torch.Tensor, num_clouds: int, num_points: int) -> PointTokens:
         """Keep each cloud's ``max_tokens`` most populated cells (M cells, (M, D) features) and pad."""

@@ -222,10 +222,11 @@ class ExportPolicy(Callback):
     folder as an artifact and registers it in the Model Registry.
 
     The registered model is named after the run's ``cage.experiment`` tag (``transport/cage`` ->
-    ``transport.cage``); each version gets the alias ``last``, and ``best`` while its final value of the
-    run's selection metric is the best: the monitor of the run's first ModelCheckpoint that has one (so a
-    run that keeps checkpoints by closed-loop success, `ClosedLoopSuccess`, also registers by it), else
-    ``val/loss`` (MLflow reserves ``latest``: ``models:/<name>/latest`` is the newest version).
+    ``transport.cage``; a study member's with its preset, ``transport.cage.paper``); each version gets
+    the alias ``last``, and ``best`` while its final value of the run's selection metric is the best: the
+    monitor of the run's first ModelCheckpoint that has one (so a run that keeps checkpoints by
+    closed-loop success, `ClosedLoopSuccess`, also registers by it), else ``val/loss`` (MLflow reserves
+    ``latest``: ``models:/<name>/latest`` is the newest version).
 
     Args:
         dirname: name of the export folder inside the run folder.
@@ -266,9 +267,10 @@ class ExportPolicy(Callback):
         client = logger.experiment
         client.log_artifacts(reference.run_id, str(self.export_dir), artifact_path=self.dirname)
         if self.register:
-            experiment = client.get_run(reference.run_id).data.tags.get(f"{tracking.TAG}experiment")
+            tags = client.get_run(reference.run_id).data.tags
             name = tracking.registered_model_name(
-                experiment or client.get_experiment(logger.experiment_id).name
+                tags.get(f"{tracking.TAG}experiment") or client.get_experiment(logger.experiment_id).name,
+                tags.get(f"{tracking.TAG}preset"),
             )
             monitor, mode = selection_metric(trainer)
             score = trainer.callback_metrics.get(monitor)

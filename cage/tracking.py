@@ -215,9 +215,11 @@ def display_path(path: str | Path) -> str:
     return str(path.relative_to(Path.cwd())) if path.is_relative_to(Path.cwd()) else str(path)
 
 
-def registered_model_name(experiment: str) -> str:
-    """Model Registry name of an experiment: ``transport/cage`` -> ``transport.cage`` (no / or : allowed)."""
-    return re.sub(r"[/:]", ".", experiment)
+def registered_model_name(experiment: str, preset: str | None = None) -> str:
+    """Model Registry name of an experiment: ``transport/cage`` -> ``transport.cage`` (no / or : allowed);
+    a study member's gets its preset, ``transport.cage.smoke``, so that runs of other sizes (a smoke run's
+    10 steps, selected by another metric) never take ``best`` from each other."""
+    return re.sub(r"[/:]", ".", experiment if preset is None else f"{experiment}.{preset}")
 
 
 def metric_key(*parts: str) -> str:

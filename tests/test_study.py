@@ -291,7 +291,9 @@ def test_smoke_ablation_study_against_a_real_server(mlflow_server: str, tmp_path
     report = rest(mlflow_server, "artifacts/list", run_id=parent_id, path="report")
     assert {f["path"] for f in report["files"]} == {"report/table.md", "report/table.csv", "report/table.png"}
     models = rest(mlflow_server, "registered-models/search")["registered_models"]
-    assert {"transport.cage", "transport.dp"} <= {m["name"] for m in models}
+    # Registered per preset: a smoke run never takes `best` from a paper run of the same experiment.
+    assert {"transport.cage.smoke", "transport.dp.smoke"} <= {m["name"] for m in models}
+    assert not {"transport.cage", "transport.dp"} & {m["name"] for m in models}
 
     # The table comes back from MLflow alone, without the outputs folder.
     code = main(["study", "report", "ablations", "--preset", "smoke", "--out", str(tmp_path / "again")])

@@ -75,3 +75,6 @@ def test_cage_reliance_on_shards_writes_its_json(synthetic_shards: Path, tmp_pat
     assert set(result["loss"]) == {"intact", "images", "images/fixed", "images/in_hand", "proprio"}
     printed = capsys.readouterr().out
     assert "16 windows of" in printed and "(train split)" in printed and "proprio" in printed
+    assert main([*argv, "--windows", "8", "--out", str(out)]) == 2  # the result is kept
+    assert "already holds an input-reliance result" in capsys.readouterr().err
+    assert json.loads(out.read_text()) == result

@@ -107,3 +107,9 @@ def test_cage_replay_writes_its_report_and_a_plot_per_episode(
     assert "open-loop replay" in printed and "blindness check" in printed
     assert main([*argv[:-1], "[1, 99]"]) == 2  # an episode the set does not have
     assert "no episodes [99]" in capsys.readouterr().err
+    # A replay is replaced only when asked, and then whole: the other episodes' plots go with it.
+    again = [*argv[:-1], "[2]", "--out", str(out)]
+    assert main(again) == 2 and "already holds a replay" in capsys.readouterr().err
+    assert json.loads((out / "replay.json").read_text()) == document
+    assert main([*again, "--overwrite", "true"]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["episode-2.png", "replay.json"]

@@ -27,6 +27,13 @@ def test_positions_are_the_seeded_draw_as_a_table_and_a_map(tmp_path, capsys) ->
     assert rows[0] == "trial,object,x_m,y_m,yaw_deg" and len(rows) == 6
     assert (tmp_path / "positions.png").read_bytes().startswith(b"\x89PNG")
     assert rows[1] in capsys.readouterr().out
+    # A workspace may have been set up by them: another draw into the same folder needs --overwrite true.
+    again = ["evaluate", "robot", "positions", "--task", "transport", "--trials", "5", "--seed", "7"]
+    assert main([*again, "--out", str(tmp_path)]) == 2
+    assert "already holds evaluation positions" in capsys.readouterr().err
+    assert json.loads((tmp_path / "positions.json").read_text()) == written
+    assert main([*again, "--out", str(tmp_path), "--overwrite", "true"]) == 0
+    assert json.loads((tmp_path / "positions.json").read_text())["positions"] != written["positions"]
 
 
 def test_scores_make_the_simulator_report_and_bad_answers_are_asked_again(tmp_path) -> None:

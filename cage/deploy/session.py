@@ -49,11 +49,11 @@ def deploy_sim(
     Returns:
         The ``deploy_log.json`` document: the log, its summary, and the stages the task reached.
     """
-    from cage.evaluation.artifacts import refuse_to_replace
     from cage.evaluation.control import PostProcess
     from cage.evaluation.recorded import recorded_image_size
     from cage.policies.folder import policy_on_meta
     from cage.sim import task_spec
+    from cage.utils import refuse_to_replace
 
     path = Path(out) / "deploy_log.json"
     refuse_to_replace(path, overwrite, "the log of a deployment session")

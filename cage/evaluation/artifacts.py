@@ -18,15 +18,6 @@ from cage.utils import safe_file_name, write_atomic
 CONTROL_HZ = 10  # the simulator's control rate (one env.step = 0.1 s)
 
 
-def refuse_to_replace(path: Path, overwrite: bool, what: str) -> None:
-    """Raise, before any work, when ``path`` (a report's last file) exists and ``overwrite`` is not set."""
-    if path.exists() and not overwrite:
-        raise FileExistsError(
-            f"{path.parent} already holds {what} ({path.name}); pass --overwrite true to replace it, or "
-            "another --out"
-        )
-
-
 def write_report(
     out: Path,
     results: dict[str, Any],

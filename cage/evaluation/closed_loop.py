@@ -27,14 +27,14 @@ from typing import Any
 import numpy as np
 
 from cage.constants import ENSEMBLE_HORIZON, ENSEMBLE_K, INFERENCE_INTERVAL, EnsembleK, InferencePrecision
-from cage.evaluation.artifacts import level_video, refuse_to_replace, write_report
+from cage.evaluation.artifacts import level_video, write_report
 from cage.evaluation.control import Policy, PostProcess
 from cage.evaluation.positions import check_positions, load_positions, positions_document
 from cage.evaluation.recorded import RecordedFrames, recorded_image_size
 from cage.evaluation.records import TrialRecord
 from cage.evaluation.report import EvaluationSpec, build_results
 from cage.evaluation.rollout import Env, RolloutConfig, rollout_batch
-from cage.utils import progress_bar
+from cage.utils import progress_bar, refuse_to_replace
 
 SIM_API = ("TASKS", "TabletopEnv", "load_levels", "task_spec")  # what evaluate uses of cage.sim
 PROGRESS_FORMAT = "{l_bar}{bar}| {n:.1f}/{total_fmt} trials [{elapsed}<{remaining}{postfix}]"

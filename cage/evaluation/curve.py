@@ -23,10 +23,9 @@ from typing import Any
 
 from cage import tracking
 from cage.constants import ENSEMBLE_HORIZON, INFERENCE_INTERVAL, InferencePrecision
-from cage.evaluation.artifacts import refuse_to_replace
 from cage.evaluation.closed_loop import evaluate
 from cage.evaluation.plots import plot_curve
-from cage.utils import write_atomic
+from cage.utils import refuse_to_replace, write_atomic
 
 SKIPPED_CHECKPOINTS = ("best", "last")  # file stems of the run's other ModelCheckpoint files
 FINAL_POLICY = "policy"  # the folder `cage fit` exports at its end, inside the run folder

@@ -23,7 +23,7 @@ from lightning.fabric.utilities.apply_func import apply_to_collection, move_data
 from cage import constants as K
 from cage.data.datamodule import DemoDataModule
 from cage.policies.base import DiffusionPolicy
-from cage.utils import write_atomic
+from cage.utils import refuse_to_replace, write_atomic
 
 
 def policy_reliance(
@@ -36,6 +36,7 @@ def policy_reliance(
     batch_size: int = 32,
     seed: int = 0,
     out: str | None = None,
+    overwrite: bool = False,
 ) -> dict[str, Any]:
     """Input reliance of an exported policy on windows of a shard set.
 
@@ -49,10 +50,13 @@ def policy_reliance(
         batch_size: windows per forward pass.
         seed: seed of the window subset, the noise, the diffusion steps and the swap partners.
         out: also write the result to this JSON file.
+        overwrite: replace the file ``out`` if it exists.
 
     Returns:
         `input_reliance`'s result, plus ``policy``, ``shards`` and ``split``.
     """
+    if out is not None:
+        refuse_to_replace(Path(out), overwrite, "an input-reliance result")
     policy = DiffusionPolicy.from_pretrained(policy_folder)
     bounds = policy.action_codec.bounds()  # the policy's normalization, whatever these shards span
     data = DemoDataModule(

@@ -30,7 +30,7 @@ import torch
 from cage import constants as K
 from cage.data.episode import Episode
 from cage.data.spec import DataSpec
-from cage.utils import write_atomic
+from cage.utils import refuse_to_replace, write_atomic
 
 # Below this share of the hold error, chunks that another episode's images leave unchanged are flagged.
 BLIND_RATIO = 0.05
@@ -144,6 +144,7 @@ def policy_replay(
     batch_size: int = 64,
     seed: int = 0,
     out: str | Path | None = None,
+    overwrite: bool = False,
 ) -> dict[str, Any]:
     """Replay an exported policy on recorded episodes (open loop) and check that it reads its images.
 
@@ -155,6 +156,7 @@ def policy_replay(
         seed: seed of the sampling noise.
         out: write ``replay.json`` and ``episode-<index>.png`` (predicted chunks over the demonstration)
             into this folder.
+        overwrite: replace a replay already in ``out`` (its plots of other episodes go with it).
 
     Returns:
         ``policy``, ``shards``, ``episodes``: one entry per episode (``index``, ``frames``, ``xyz_error_m``,
@@ -165,6 +167,8 @@ def policy_replay(
     from cage.data.shards import iter_episodes, resolve_shards
     from cage.policies import DiffusionPolicy
 
+    if out is not None:
+        refuse_to_replace(Path(out) / "replay.json", overwrite, "a replay")
     policy = DiffusionPolicy.from_pretrained(policy_folder)
     shard_set = resolve_shards(shards)
     known = [entry["index"] for entry in shard_set.episodes]
@@ -195,6 +199,10 @@ def policy_replay(
 
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
+        plotted = {f"episode-{index}.png" for index in chosen}
+        for stale in out.glob("episode-*.png"):  # a replaced replay's other episodes
+            if stale.name not in plotted:
+                stale.unlink()
         for index, replay in zip(chosen, replays, strict=True):
             write_atomic(
                 out / f"episode-{index}.png",

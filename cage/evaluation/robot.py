@@ -29,7 +29,7 @@ from cage.evaluation.positions import check_positions, load_positions, positions
 from cage.evaluation.records import TrialRecord
 from cage.evaluation.report import build_results
 from cage.evaluation.rollout import RolloutConfig
-from cage.utils import write_atomic
+from cage.utils import refuse_to_replace, write_atomic
 
 SCORES_NAME = "scores.json"
 
@@ -53,7 +53,11 @@ ROBOT_TASKS = {
 
 
 def robot_positions(
-    task: str, trials: int = 15, seed: int = 500, out: str = "outputs/robot/positions"
+    task: str,
+    trials: int = 15,
+    seed: int = 500,
+    out: str = "outputs/robot/positions",
+    overwrite: bool = False,
 ) -> dict[str, Any]:
     """Draw the evaluation positions of a task beforehand and write them to place the objects by.
 
@@ -63,6 +67,7 @@ def robot_positions(
         trials: number of trials (the paper: 15).
         seed: seed of the draw (the official code's: 500).
         out: folder for ``positions.json``, ``positions.csv`` and ``positions.png``.
+        overwrite: replace the positions already in ``out`` (a workspace may have been set up by them).
 
     Returns:
         The positions document.
@@ -72,8 +77,9 @@ def robot_positions(
 
     if trials < 1:
         raise ValueError(f"need trials >= 1, got {trials=}")
-    document = positions_document(task_spec(task), trials, seed)
     folder = Path(out)
+    refuse_to_replace(folder / "positions.json", overwrite, "evaluation positions")
+    document = positions_document(task_spec(task), trials, seed)
     folder.mkdir(parents=True, exist_ok=True)
     write_atomic(folder / "positions.json", to_json(document).encode())
     write_atomic(folder / "positions.csv", positions_table(document).encode())

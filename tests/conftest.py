@@ -23,15 +23,21 @@ torch.set_num_threads(min(2, os.cpu_count() or 1))
 
 @pytest.fixture(scope="session", autouse=True)
 def isolated_mlflow(tmp_path_factory: pytest.TempPathFactory):
-    """Every MLflow write of the test session goes to a temporary sqlite store."""
+    """Every MLflow write of the test session goes to a temporary sqlite store, artifacts included: a
+    sqlite store keeps them in ``./mlruns`` of the working directory, so the session runs in the store's
+    folder (the tests name every file they read by its absolute path)."""
     root = tmp_path_factory.mktemp("mlflow")
-    old = os.environ.get("MLFLOW_TRACKING_URI")
+    old, cwd = os.environ.get("MLFLOW_TRACKING_URI"), os.getcwd()
     os.environ["MLFLOW_TRACKING_URI"] = f"sqlite:///{root / 'mlflow.db'}"
-    yield os.environ["MLFLOW_TRACKING_URI"]
-    if old is None:
-        os.environ.pop("MLFLOW_TRACKING_URI", None)
-    else:
-        os.environ["MLFLOW_TRACKING_URI"] = old
+    os.chdir(root)
+    try:
+        yield os.environ["MLFLOW_TRACKING_URI"]
+    finally:
+        os.chdir(cwd)
+        if old is None:
+            os.environ.pop("MLFLOW_TRACKING_URI", None)
+        else:
+            os.environ["MLFLOW_TRACKING_URI"] = old
 
 
 @pytest.fixture(scope="session")

@@ -41,7 +41,7 @@ demo: install
 	$(CAGE) evaluate --ckpt $(DEMO_RUN)policy $(DEMO_EVAL) \
 		--levels default --trials 15 --out $(DEMO_DIR)/evaluation --overwrite true
 	$(CAGE) reliance --ckpt $(DEMO_RUN)policy --shards $(DEMO_DIR)/shards \
-		--out $(DEMO_DIR)/evaluation/reliance.json
+		--out $(DEMO_DIR)/evaluation/reliance.json --overwrite true
 
 # Inference latency per prediction at full size, the official agent's way against ours (frame-token cache,
 # keys and values once per prediction) at a prediction every 4 and every step, CAGE against DP; a denoiser

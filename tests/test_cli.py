@@ -168,3 +168,14 @@ def test_a_fit_without_a_length_is_one_clear_error(synthetic_shards: Path, tmp_p
     code = main(fit_args(synthetic_shards, "--trainer.max_epochs", "-1", "--trainer.max_time", "00:00:01:00",
                          "--trainer.default_root_dir", str(tmp_path)))  # fmt: skip
     assert code == 2 and "set trainer.max_epochs or trainer.max_steps" in capsys.readouterr().err
+
+
+def test_make_demo_runs_again_over_its_own_outputs() -> None:
+    """Every command of `make demo` that writes an --out replaces it (each refuses to without
+    --overwrite true), so that a second `make demo` in the same checkout runs through."""
+    makefile = (Path(__file__).resolve().parents[1] / "Makefile").read_text()
+    recipe = makefile.split("\ndemo:", 1)[1].split("\n\n", 1)[0].replace("\\\n", " ")
+    commands = [line.strip() for line in recipe.splitlines() if line.strip().startswith("$(CAGE)")]
+    writing = [c for c in commands if "--out " in c]
+    assert len(writing) >= 4  # data generate, curve, evaluate, reliance
+    assert [c for c in writing if "--overwrite true" not in c] == []

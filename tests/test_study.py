@@ -98,6 +98,16 @@ def test_a_preset_selecting_by_another_tasks_success_is_refused(tmp_path: Path) 
     message = r"preset 'paper' selects checkpoints of .*'dumping/tiny' \(task dumping\) by .* in transport"
     with pytest.raises(RegistryError, match=message):
         registry.member("dumping/tiny", registry.preset("paper"), ("L0",))
+    broken = tmp_path / "broken.yaml"
+    broken.write_text("trainer: [unclosed\n")
+    folder = write_registry(
+        tmp_path / "second",
+        f"dumping/tiny:\n  task: dumping\n  method: cage\n  configs: [{TINY}]\n",
+        "",
+        f"paper:\n  configs: {{cage: [{broken}]}}\n",
+    )
+    with pytest.raises(RegistryError, match=r"broken.yaml: not valid YAML"):
+        load_registry(folder).member("dumping/tiny", load_registry(folder).preset("paper"), ("L0",))
 
 
 ENTRY = "a:\n  task: transport\n  method: cage\n  configs: []\n"

@@ -9,7 +9,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -113,7 +113,8 @@ class Registry:
                 f"(needed by experiment {exp.name!r})"
             )
         configs = (*exp.configs, *preset.configs[exp.method], *preset.task_configs.get(exp.task, ()))
-        selected_by = _closed_loop_task(configs)
+        texts = [(path, path.read_bytes()) for path in configs]  # read once: parsed here, hashed below
+        selected_by = _closed_loop_task(texts)
         if selected_by not in (None, exp.task):
             raise RegistryError(
                 f"{self.root / PRESETS_FILE}: preset {preset.name!r} selects checkpoints of experiment "
@@ -122,9 +123,9 @@ class Registry:
             )
         trials = preset.trials if preset.trials is not None else exp.trials
         digest = hashlib.sha256()
-        for path in configs:
+        for path, text in texts:
             name = os.path.relpath(path, self.root.parent)
-            digest.update(name.encode() + b"\0" + path.read_bytes() + b"\0")
+            digest.update(name.encode() + b"\0" + text + b"\0")
         protocol = {
             "args": preset.args, "task": exp.task,
             "episodes": preset.episodes, "image_size": preset.image_size,
@@ -137,12 +138,17 @@ class Registry:
         )
 
 
-def _closed_loop_task(configs: tuple[Path, ...]) -> str | None:
+def _closed_loop_task(texts: Sequence[tuple[Path, bytes]]) -> str | None:
     """The task whose closed-loop success `ClosedLoopSuccess` selects checkpoints by in a composed config
-    stack (the last config that sets ``trainer.callbacks`` holds the list); None without one."""
+    stack ((path, contents) in order; the last config that sets ``trainer.callbacks`` holds the list);
+    None without one."""
     task = None
-    for path in configs:
-        callbacks = ((yaml.safe_load(path.read_text()) or {}).get("trainer") or {}).get("callbacks")
+    for path, text in texts:
+        try:
+            config = yaml.safe_load(text) or {}
+        except yaml.YAMLError as error:
+            raise RegistryError(f"{path}: not valid YAML ({error})") from None
+        callbacks = ((config if isinstance(config, dict) else {}).get("trainer") or {}).get("callbacks")
         if callbacks is None:
             continue
         task = None

@@ -6,7 +6,9 @@
 #   label:      the row name in study tables
 #   evaluation: levels file (a name shipped with cage.sim or a path) and trials per level; optionally the
 #               method's own temporal ensemble (ensemble_horizon, ensemble_k; default CAGE's: 12 and
-#               [0.05, 0.05, -0.1]), as `cage evaluate --ensemble_horizon --ensemble_k` take them
+#               [0.05, 0.05, -0.1]), as `cage evaluate --ensemble_horizon --ensemble_k` take them, or
+#               ensemble_k_per_step: k per control step of a chunk's age (RISE's), times the preset's
+#               prediction interval
 # Train one outside a study: cage fit --config <configs...> [--config <preset configs...>]
 
 transport/cage:
@@ -71,8 +73,8 @@ transport/rise-lite:
   configs: [experiments/transport.yaml, experiments/methods/rise_lite.yaml]
   label: RISE-lite
   # RISE's protocol (the paper's Table: the ensemble over all T_a steps; RISE's eval.py weighs a chunk
-  # exp(-0.01 * its age in steps), newer ones more: -0.04 a chunk at a prediction every 4 steps)
-  evaluation: {levels: default, trials: 15, ensemble_horizon: 20, ensemble_k: -0.04}
+  # exp(-0.01 * its age in steps), newer ones more: k -0.04 at a prediction every 4 steps, -0.01 at every step)
+  evaluation: {levels: default, trials: 15, ensemble_horizon: 20, ensemble_k_per_step: -0.01}
 
 dumping/cage:
   task: dumping
@@ -94,5 +96,5 @@ dumping/rise-lite:
   configs: [experiments/transport.yaml, experiments/methods/rise_lite.yaml, experiments/tasks/dumping.yaml]
   label: RISE-lite
   # RISE's protocol (the paper's Table: the ensemble over all T_a steps; RISE's eval.py weighs a chunk
-  # exp(-0.01 * its age in steps), newer ones more: -0.04 a chunk at a prediction every 4 steps)
-  evaluation: {levels: default, trials: 15, ensemble_horizon: 20, ensemble_k: -0.04}
+  # exp(-0.01 * its age in steps), newer ones more: k -0.04 at a prediction every 4 steps, -0.01 at every step)
+  evaluation: {levels: default, trials: 15, ensemble_horizon: 20, ensemble_k_per_step: -0.01}

@@ -47,7 +47,8 @@ def tiny_registry(root: Path, preset_args: list[str]) -> Path:
         "  label: tiny CAGE\n",
         "tiny:\n  experiments: [transport/tiny]\n  levels: [L0, L1_cam]\n",
         f"smoke:\n  configs: {{cage: []}}\n  args: {json.dumps(preset_args)}\n"
-        "  data: {episodes: 2, image_size: 32}\n  evaluation: {trials: 1, max_steps: 4, video: false}\n",
+        "  data: {episodes: 2, image_size: 32}\n"
+        "  evaluation: {trials: 1, max_steps: 4, video: false, inference_interval: 2}\n",
     )
 
 
@@ -75,11 +76,11 @@ def test_the_shipped_registry_loads_and_every_study_member_exists() -> None:
         smoke.fingerprint == registry.member("transport/cage", registry.preset("smoke"), ("L0",)).fingerprint
     )
     # RISE-lite is evaluated with RISE's ensemble (all T_a steps, newer chunks weighing more).
-    assert registry.experiments["transport/rise-lite"].ensemble == {
-        "ensemble_horizon": 20,
-        "ensemble_k": -0.04,
-    }
-    assert registry.experiments["transport/cage"].ensemble == {}
+    # RISE's weighs a chunk exp(-0.01 * its age in steps): k per chunk follows the prediction interval.
+    for preset, k in (("paper", -0.04), ("cpu", -0.01)):
+        member = registry.member("transport/rise-lite", registry.preset(preset), ("L0",))
+        assert member.ensemble == {"ensemble_horizon": 20, "ensemble_k": k}
+    assert registry.member("transport/cage", registry.preset("cpu"), ("L0",)).ensemble == {}
     # The paper preset selects checkpoints by closed-loop success in each experiment's own task.
     paper = registry.preset("paper")
     assert registry.member("dumping/cage", paper, ("L0",)).configs[-1].name == "closed_loop_dumping.yaml"
@@ -131,6 +132,16 @@ ENTRY = "a:\n  task: transport\n  method: cage\n  configs: []\n"
             "field 'evaluation': k must be one float or 3",
         ),
         (ENTRY + "  evaluation: {ensemble_horizon: 0}\n", "", "field 'evaluation': horizon must be >= 1"),
+        (
+            ENTRY + "  evaluation: {ensemble_k: 0.1, ensemble_k_per_step: -0.01}\n",
+            "",
+            "give ensemble_k or ensemble_k_per_step, not both",
+        ),
+        (
+            ENTRY + "  evaluation: {ensemble_k_per_step: [1, 2]}\n",
+            "",
+            "ensemble_k_per_step': expected one number",
+        ),
     ],
 )
 def test_bad_registry_entries_are_one_clear_error(
@@ -141,6 +152,81 @@ def test_bad_registry_entries_are_one_clear_error(
         load_registry(folder)
     assert message in str(error.value)
     assert str(folder) in str(error.value)  # names the file
+
+
+def resolved_model(configs: tuple[Path, ...], capsys: pytest.CaptureFixture) -> tuple[dict, dict]:
+    """The model and data sections `cage fit` would run with for a config stack (``--print_config``)."""
+    import yaml
+
+    with pytest.raises(SystemExit) as stop:
+        main(["fit", *(f"--config={p}" for p in configs), "--print_config"])
+    assert stop.value.code in (0, None)
+    config = yaml.safe_load(capsys.readouterr().out)
+    return config["model"], config["data"]
+
+
+def test_the_cpu_preset_trains_make_demos_cage_and_keeps_each_ablations_box(
+    capsys: pytest.CaptureFixture,
+) -> None:
+    registry = load_registry(ROOT / "registry")
+    cpu = registry.preset("cpu")
+    boxes = {}
+    for name in ("transport/cage", "transport/cage-no-attn-unet", "transport/cage-no-perceiver",
+                 "transport/cage-no-dinov2", "transport/cage-obs-horizon-8", "transport/dp"):  # fmt: skip
+        member = registry.member(name, cpu, ("L0",))
+        assert member.inference_interval == 1  # a prediction every control step, as make demo
+        model, data = resolved_model(member.configs, capsys)
+        args = model["init_args"]
+        assert data["batch_size"] == 32 and args["lr"] == 1.5e-3  # make demo's budget for every member
+        boxes[name] = (
+            model["class_path"].rsplit(".", 1)[-1], args["encoder"], args.get("resnet"),
+            args.get("compressor"), args.get("denoiser"), args["obs_horizon"],
+        )  # fmt: skip
+    assert boxes == {
+        "transport/cage": ("CAGE", "cnn", "resnet18", "causal_perceiver", "attn_unet", 2),
+        "transport/cage-no-attn-unet": ("CAGE", "cnn", "resnet18", "causal_perceiver", "film_unet", 2),
+        "transport/cage-no-perceiver": ("CAGE", "cnn", "resnet18", "average", "film_unet", 2),
+        # the keypoint CNN stands in for DINOv2 here: the ablation's ResNet comes back (at CPU size)
+        "transport/cage-no-dinov2": ("CAGE", "resnet", "resnet18", "average", "film_unet", 2),
+        "transport/cage-obs-horizon-8": ("CAGE", "cnn", "resnet18", "causal_perceiver", "attn_unet", 8),
+        "transport/dp": ("DP", "cnn", "resnet18", None, None, 2),
+    }
+    # Presets without an interval keep evaluate's default (the official 4).
+    assert registry.member("transport/cage", registry.preset("smoke"), ("L0",)).inference_interval == 4
+
+
+@pytest.mark.parametrize(
+    ("preset", "message"),
+    [
+        ("  experiment_configs: {transport/nope: []}\n", "'experiment_configs': unknown experiment(s)"),
+        ("  experiment_configs: {a: [missing.yaml]}\n", "configs.a': config 'missing.yaml' not found"),
+        ("  evaluation: {inference_interval: 0}\n", "inference_interval': expected an integer >= 1"),
+        ("  evaluation: {inference_interval: 2.5}\n", "inference_interval': expected an integer >= 1"),
+    ],
+)  # fmt: skip
+def test_bad_preset_entries_are_one_clear_error(tmp_path: Path, preset: str, message: str) -> None:
+    folder = write_registry(tmp_path, ENTRY, "", "p:\n  configs: {cage: []}\n" + preset)
+    with pytest.raises(RegistryError) as error:
+        load_registry(folder)
+    assert message in str(error.value) and str(folder / "presets.yaml") in str(error.value)
+
+
+def test_experiment_configs_compose_last_and_shape_the_fingerprint(tmp_path: Path) -> None:
+    extra = tmp_path / "extra.yaml"
+    extra.write_text("model:\n  init_args:\n    obs_horizon: 8\n")
+    method = tmp_path / "method.yaml"
+    method.write_text("model:\n  init_args:\n    obs_horizon: 2\n")
+    presets = f"plain:\n  configs: {{cage: [{method}]}}\n"
+    folder = write_registry(
+        tmp_path,
+        f"a:\n  task: transport\n  method: cage\n  configs: [{TINY}]\n",
+        "",
+        presets + f"extra:\n  configs: {{cage: [{method}]}}\n  experiment_configs: {{a: [{extra}]}}\n",
+    )
+    registry = load_registry(folder)
+    plain, with_extra = (registry.member("a", registry.preset(p), ("L0",)) for p in ("plain", "extra"))
+    assert plain.configs == (Path(TINY), method) and with_extra.configs == (Path(TINY), method, extra)
+    assert plain.fingerprint != with_extra.fingerprint
 
 
 def test_unknown_study_lists_the_known_ones(capsys: pytest.CaptureFixture) -> None:
@@ -170,6 +256,8 @@ def test_study_resumes_and_refuses_a_changed_member_unless_forced(tmp_path: Path
     registry = tiny_registry(tmp_path, SMOKE_ARGS)
     (first,) = run_study("tiny", "smoke", registry=registry, **common)
     assert first.trained
+    results = json.loads((tmp_path / "out/tiny/smoke/transport_tiny/evaluation/results.json").read_text())
+    assert results["settings"]["rollout"]["inference_interval"] == 2  # the preset's, not evaluate's 4
     (again,) = run_study("tiny", "smoke", registry=registry, **common)
     assert not again.trained and again.run_id == first.run_id  # finished: skipped, nothing retrained
 
@@ -312,3 +400,4 @@ def test_smoke_ablation_study_against_a_real_server(mlflow_server: str, tmp_path
     for label in ("CAGE (ours)", "- Attn-UNet", "- Causal Obs. Perceiver", "- DINOv2", "DP"):
         assert f"| {label} |" in markdown
     assert "L1_cam drop" in markdown
+    assert "Preset: every code path in seconds per member" in markdown  # what the rows hold at this preset

@@ -16,11 +16,13 @@ from typing import Any
 
 import yaml
 
-from cage.constants import ENSEMBLE_HORIZON, ENSEMBLE_K
+from cage.constants import ENSEMBLE_HORIZON, ENSEMBLE_K, INFERENCE_INTERVAL
 from cage.evaluation.ensemble import TemporalEnsemble
 
 EXPERIMENTS_FILE, STUDIES_FILE, PRESETS_FILE = "experiments.yaml", "studies.yaml", "presets.yaml"
-ENSEMBLE_FIELDS = ("ensemble_horizon", "ensemble_k")  # an experiment's own temporal ensemble in evaluation
+# An experiment's own temporal ensemble in evaluation: `cage evaluate`'s two arguments, or the coefficient
+# per control step of a chunk's age (RISE's weighting), which a member's prediction interval turns into k.
+ENSEMBLE_FIELDS = ("ensemble_horizon", "ensemble_k", "ensemble_k_per_step")
 METHODS = ("cage", "dp", "rise_lite")
 
 
@@ -39,7 +41,15 @@ class Experiment:
     label: str
     levels: str = "default"
     trials: int = 15
-    ensemble: Mapping[str, Any] = field(default_factory=dict)  # ensemble_horizon / ensemble_k for evaluate
+    ensemble: Mapping[str, Any] = field(default_factory=dict)  # ENSEMBLE_FIELDS it sets
+
+    def ensemble_at(self, inference_interval: int) -> dict[str, Any]:
+        """`cage evaluate`'s ensemble arguments at a prediction every ``inference_interval`` steps."""
+        ensemble = dict(self.ensemble)
+        per_step = ensemble.pop("ensemble_k_per_step", None)
+        if per_step is not None:  # chunk i, the oldest first, is (n - i) * interval steps old
+            ensemble["ensemble_k"] = per_step * inference_interval
+        return ensemble
 
 
 @dataclass(frozen=True)
@@ -50,12 +60,15 @@ class Preset:
     description: str
     configs: Mapping[str, tuple[Path, ...]]
     task_configs: Mapping[str, tuple[Path, ...]] = field(default_factory=dict)  # after configs, per task
+    # Last of all, per experiment: where the method's configs replace a box that experiment changes.
+    experiment_configs: Mapping[str, tuple[Path, ...]] = field(default_factory=dict)
     args: tuple[str, ...] = ()
     episodes: int = 50
     image_size: int = 224
     trials: int | None = None
     max_steps: int | None = None
     video: bool = True
+    inference_interval: int | None = None  # None: `cage evaluate`'s default (the official 4)
 
 
 @dataclass(frozen=True)
@@ -79,6 +92,8 @@ class Member:
     trials: int
     max_steps: int | None
     video: bool
+    inference_interval: int  # control steps between two predictions in evaluation
+    ensemble: Mapping[str, Any]  # `cage evaluate`'s ensemble_horizon / ensemble_k the experiment sets
     fingerprint: str = field(compare=False)
 
 
@@ -112,7 +127,12 @@ class Registry:
                 f"method {exp.method!r} "
                 f"(needed by experiment {exp.name!r})"
             )
-        configs = (*exp.configs, *preset.configs[exp.method], *preset.task_configs.get(exp.task, ()))
+        configs = (
+            *exp.configs,
+            *preset.configs[exp.method],
+            *preset.task_configs.get(exp.task, ()),
+            *preset.experiment_configs.get(exp.name, ()),
+        )
         texts = [(path, path.read_bytes()) for path in configs]  # read once: parsed here, hashed below
         selected_by = _closed_loop_task(texts)
         if selected_by not in (None, exp.task):
@@ -131,10 +151,22 @@ class Registry:
             "episodes": preset.episodes, "image_size": preset.image_size,
             "levels_file": exp.levels, "levels": levels, "trials": trials, "max_steps": preset.max_steps,
         }  # fmt: skip
-        protocol.update(exp.ensemble)  # only where an experiment sets them: other fingerprints stay
+        interval = INFERENCE_INTERVAL if preset.inference_interval is None else preset.inference_interval
+        ensemble = exp.ensemble_at(interval)
+        protocol.update(ensemble)  # only where an experiment sets them: other fingerprints stay
+        if preset.inference_interval is not None:  # likewise
+            protocol["inference_interval"] = preset.inference_interval
         digest.update(json.dumps(protocol, sort_keys=True).encode())
         return Member(
-            exp, configs, preset.args, trials, preset.max_steps, preset.video, digest.hexdigest()[:16]
+            experiment=exp,
+            configs=configs,
+            args=preset.args,
+            trials=trials,
+            max_steps=preset.max_steps,
+            video=preset.video,
+            inference_interval=interval,
+            ensemble=ensemble,
+            fingerprint=digest.hexdigest()[:16],
         )
 
 
@@ -181,7 +213,7 @@ def load_registry(folder: str | Path | None = None) -> Registry:
         for name, fields in _load(root / EXPERIMENTS_FILE).items()
     }
     presets = {
-        name: _preset(name, fields, root / PRESETS_FILE, project)
+        name: _preset(name, fields, root / PRESETS_FILE, project, experiments)
         for name, fields in _load(root / PRESETS_FILE).items()
     }
     studies = {
@@ -249,6 +281,13 @@ def _experiment(name: str, fields: dict[str, Any], path: Path, project: Path) ->
     evaluation = fields.get("evaluation") or {}
     _fields(evaluation, f"{where}, field 'evaluation'", set(), {"levels", "trials", *ENSEMBLE_FIELDS})
     ensemble = {key: evaluation[key] for key in ENSEMBLE_FIELDS if key in evaluation}
+    if {"ensemble_k", "ensemble_k_per_step"} <= set(ensemble):
+        raise RegistryError(f"{where}, field 'evaluation': give ensemble_k or ensemble_k_per_step, not both")
+    per_step = ensemble.get("ensemble_k_per_step")
+    if per_step is not None and (isinstance(per_step, bool) or not isinstance(per_step, (int, float))):
+        raise RegistryError(
+            f"{where}, field 'evaluation.ensemble_k_per_step': expected one number, got {per_step!r}"
+        )
     horizon, k = ensemble.get("ensemble_horizon", ENSEMBLE_HORIZON), ensemble.get("ensemble_k", ENSEMBLE_K)
     try:
         TemporalEnsemble(int(horizon), k if isinstance(k, (int, float)) else tuple(k))
@@ -266,9 +305,12 @@ def _experiment(name: str, fields: dict[str, Any], path: Path, project: Path) ->
     )
 
 
-def _preset(name: str, fields: dict[str, Any], path: Path, project: Path) -> Preset:
+def _preset(
+    name: str, fields: dict[str, Any], path: Path, project: Path, experiments: Mapping[str, Experiment]
+) -> Preset:
     where = f"{path}: preset {name!r}"
-    _fields(fields, where, {"configs"}, {"description", "task_configs", "args", "data", "evaluation"})
+    optional = {"description", "task_configs", "experiment_configs", "args", "data", "evaluation"}
+    _fields(fields, where, {"configs"}, optional)
     configs = fields["configs"] or {}
     unknown = set(configs) - set(METHODS)
     if unknown:
@@ -277,8 +319,24 @@ def _preset(name: str, fields: dict[str, Any], path: Path, project: Path) -> Pre
         )
     data = fields.get("data") or {}
     _fields(data, f"{where}, field 'data'", set(), {"episodes", "image_size"})
+    per_experiment = fields.get("experiment_configs") or {}
+    unknown = [e for e in per_experiment if e not in experiments]
+    if unknown:
+        raise RegistryError(
+            f"{where}, field 'experiment_configs': unknown experiment(s) {unknown}; see {EXPERIMENTS_FILE}"
+        )
     evaluation = fields.get("evaluation") or {}
-    _fields(evaluation, f"{where}, field 'evaluation'", set(), {"trials", "max_steps", "video"})
+    _fields(
+        evaluation,
+        f"{where}, field 'evaluation'",
+        set(),
+        {"trials", "max_steps", "video", "inference_interval"},
+    )
+    interval = evaluation.get("inference_interval")
+    if interval is not None and (isinstance(interval, bool) or not isinstance(interval, int) or interval < 1):
+        raise RegistryError(
+            f"{where}, field 'evaluation.inference_interval': expected an integer >= 1, got {interval!r}"
+        )
     return Preset(
         name=name,
         description=str(fields.get("description", "")),
@@ -287,12 +345,17 @@ def _preset(name: str, fields: dict[str, Any], path: Path, project: Path) -> Pre
             t: _config_paths(p, f"{where}, field 'task_configs.{t}'", project)
             for t, p in (fields.get("task_configs") or {}).items()
         },
+        experiment_configs={
+            e: _config_paths(p, f"{where}, field 'experiment_configs.{e}'", project)
+            for e, p in per_experiment.items()
+        },
         args=tuple(str(a) for a in fields.get("args") or ()),
         episodes=int(data.get("episodes", 50)),
         image_size=int(data.get("image_size", 224)),
         trials=evaluation.get("trials"),
         max_steps=evaluation.get("max_steps"),
         video=bool(evaluation.get("video", True)),
+        inference_interval=interval,
     )
 
 

@@ -16,6 +16,7 @@ from cage.study.runner import (
     DONE,
     LEVELS,
     MEMBERS,
+    PRESET_DESCRIPTION,
     STAGES,
     STATUS,
     StudyError,
@@ -65,8 +66,10 @@ def study_tables(client, experiment_id: str, parent) -> list[TaskTable]:
     return list(tables.values())
 
 
-def to_markdown(tables: list[TaskTable], title: str) -> str:
+def to_markdown(tables: list[TaskTable], title: str, preset_description: str = "") -> str:
     lines = [f"# {title}", ""]
+    if preset_description:  # at the cpu preset, say, the "DINOv2" rows hold a keypoint CNN
+        lines += [f"Preset: {preset_description}.", ""]
     for table in tables:
         lines += [f"## {table.task}", ""]
         header = ["member"] + [f"{lvl} {stage}" for lvl in table.levels for stage in table.stages]
@@ -185,7 +188,7 @@ def report_study(
     folder = Path(out) / name / preset / "report"
     folder.mkdir(parents=True, exist_ok=True)
     files = {
-        "table.md": to_markdown(tables, title).encode(),
+        "table.md": to_markdown(tables, title, parent.data.tags.get(PRESET_DESCRIPTION, "")).encode(),
         "table.csv": to_csv(tables).encode(),
         "table.png": to_figure(tables, title),
     }

@@ -22,6 +22,7 @@ ROLE, STUDY, PRESET, MEMBER, STATUS, FINGERPRINT = (
     f"{tracking.TAG}{k}" for k in ("role", "study", "preset", "member", "status", "fingerprint")
 )
 MEMBERS, LEVELS, STAGES = (f"{tracking.TAG}{k}" for k in ("members", "levels", "stages"))
+PRESET_DESCRIPTION = f"{tracking.TAG}preset_description"  # what the table's rows hold at this preset
 DONE, SUPERSEDED = "done", "superseded"
 
 
@@ -131,6 +132,7 @@ def run_study(
     # Tags, not params: a study may gain members or levels between two runs (params are immutable).
     for key, values in ((MEMBERS, study.experiments), (LEVELS, study.levels), (STAGES, study.stages or ())):
         client.set_tag(parent_id, key, ",".join(values))
+    client.set_tag(parent_id, PRESET_DESCRIPTION, chosen.description)
 
     outcomes = []
     try:
@@ -226,8 +228,9 @@ def _run_member(
         results = evaluate(
             export, exp.task, levels=exp.levels, trials=member.trials, out=folder / "evaluation",
             level_names=list(study.levels), max_steps=member.max_steps, video=member.video,
+            inference_interval=member.inference_interval,
             overwrite=True,  # a member run again (its last run failed) replaces its own report
-            **exp.ensemble,
+            **member.ensemble,
         )  # fmt: skip
         tracking.log_evaluation(
             tracking.RunReference(uri, run_id),

@@ -1,9 +1,11 @@
 # Presets: how big a study runs. `cage study run NAME --preset P`. Fields:
 #   configs:    per method, configs composed after the experiment's stack
 #   task_configs: per task, configs composed after those (a task's own checkpoint selection)
+#   experiment_configs: per experiment, configs composed last (where the method's configs replace a box
+#               that experiment changes)
 #   args:       extra `cage fit` arguments, for every member
 #   data:       the demonstrations each task is trained on (generated once into data/<preset>/<task>)
-#   evaluation: overrides of the experiments' protocol (trials, max_steps, video)
+#   evaluation: overrides of the experiments' protocol (trials, max_steps, video, inference_interval)
 
 paper:
   description: the paper's configuration (DINOv2-L, 224 px, 500 epochs); a GPU per member
@@ -19,12 +21,22 @@ paper:
   data: {episodes: 50, image_size: 224}
 
 cpu:
-  description: the CPU presets (small models, 128 px data), about an hour of training per member on 2 cores
+  description: make demo's recipe on 2 CPU cores (a keypoint CNN standing in for DINOv2, 100 demos at 128 px, 45 minutes of training per member)
+  # No pretrained DINOv2 on a CPU-only machine, and a ViT trained from scratch in an hour does not find the
+  # block (README, "Learning on 2 CPU cores"): CAGE's encoder box holds make demo's keypoint CNN and DP
+  # gets the same CNN, so the boxes after the encoder are what the table compares. Where that replaces a
+  # box an experiment changes, experiment_configs puts the experiment's back. At T_o 2 (make demo's)
+  # transport/cage-obs-horizon-2 trains what transport/cage trains.
   configs:
-    cage: [experiments/presets/cpu.yaml]
-    dp: [experiments/presets/cpu_dp.yaml]
+    cage: [experiments/presets/cpu.yaml, experiments/presets/cpu_cnn.yaml]
+    dp: [experiments/presets/cpu_dp.yaml, experiments/presets/cpu_dp_cnn.yaml]
     rise_lite: [experiments/presets/cpu_rise_lite.yaml]
-  data: {episodes: 50, image_size: 128}
+  experiment_configs:
+    transport/cage-no-dinov2: [experiments/presets/cpu_no_dinov2.yaml]
+    transport/cage-obs-horizon-8: [experiments/ablations/obs_horizon_8.yaml]
+  data: {episodes: 100, image_size: 128}
+  # A prediction every control step, as make demo evaluates: the simulator waits for the policy.
+  evaluation: {inference_interval: 1}
 
 smoke:
   description: every code path in seconds per member (two optimizer steps, one trial per level); numbers mean nothing

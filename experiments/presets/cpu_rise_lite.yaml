@@ -7,8 +7,11 @@ trainer:
   accelerator: cpu
   devices: 1
   precision: 32-true
-  max_epochs: 22
-  check_val_every_n_epoch: 11
+  # 15 epochs of make demo's 100 demonstrations (90 train episodes, 486 steps an epoch at batch 16): 7,290
+  # steps in 38 minutes on 2 cores; the guard is make demo's.
+  max_epochs: 15
+  max_time: "00:00:45:00"
+  check_val_every_n_epoch: 5
   log_every_n_steps: 5
 data:
   batch_size: 16

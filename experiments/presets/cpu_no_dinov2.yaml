@@ -1,7 +1,7 @@
 # "- DINOv2" at the cpu registry preset. There CAGE's encoder box holds make demo's keypoint CNN
 # (presets/cpu_cnn.yaml, composed after the experiment's stack, replaces ablations/no_dinov2.yaml's
-# choice), so this puts the ablation's encoder back, DP's ResNet from scratch, at presets/cpu.yaml's
-# ResNet-18 (the paper's ResNet-50 costs about twice as much a step on 2 CPU cores).
+# choice), so this puts the ablation's encoder back, DP's ResNet from scratch, at the ResNet-18 that
+# presets/cpu.yaml shrinks it to on 2 CPU cores (the paper's is ResNet-50).
 model:
   init_args:
     encoder: resnet

@@ -2,7 +2,8 @@
 # of ResNet-18, its trainer (20 epochs at batch 32, the 45-minute guard), learning rate and UNet widths, so
 # that CAGE and DP differ only in what comes after the encoder (the causal perceiver and the Attn-UNet
 # against one feature per camera and frame and the FiLM UNet). With presets/cpu_dp.yaml's 64-128-256 UNet
-# a step cost 1.7 times CAGE's and the guard would have cut the schedule at about 80 %. Compose after
+# DP trained at about 1.6 steps a second against CAGE's 2.6-2.9 (different runs, not side by side), so the
+# guard would have cut its schedule short; with 64-128 it ran all 20 epochs in 25 minutes. Compose after
 # presets/cpu_dp.yaml:
 #   --config experiments/transport.yaml --config experiments/methods/dp.yaml \
 #   --config experiments/presets/cpu_dp.yaml --config experiments/presets/cpu_dp_cnn.yaml

@@ -27,7 +27,7 @@ test: install
 # camera) and L2, and which of its inputs the trained policy uses (held-out episodes). The simulator waits
 # for the policy, so it predicts at every control step (the official 4 is a real robot's latency budget:
 # a prediction must fit in 0.4 s); on the same policy that raised L0 drop from 0.53 / 0.47 to 0.67 / 0.73
-# (seeds 0 / 1, README).
+# (seeds 0 / 1, docs/learning-on-cpu.md).
 DEMO_EPISODES ?= 100
 DEMO_EVAL = --task transport --inference_interval 1
 DEMO_RUN = "$$(ls -td $(DEMO_DIR)/runs/*/*/ | head -1)"

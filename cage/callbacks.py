@@ -295,11 +295,11 @@ def selection_metric(trainer: pl.Trainer) -> tuple[str, str]:
 class ClosedLoopSuccess(Callback):
     """Closed-loop success in the simulator every few epochs, as training metrics to keep checkpoints by.
 
-    A validation loss says little about closed-loop success (README: held-out loss did not rank the CPU
-    candidates). Every ``every_n_epochs`` epochs, at the end of the training epoch, rank 0 rolls the policy
-    out (the EMA weights when the run averages them, as `ExportPolicy` exports) for ``trials`` episodes
-    of ``task`` at ``level`` (`cage.evaluation.evaluate_policy`, the same starts and noise every time) and
-    every rank logs:
+    A validation loss says little about closed-loop success (held-out loss did not rank the CPU candidates:
+    docs/learning-on-cpu.md). Every ``every_n_epochs`` epochs, at the end of the training epoch, rank 0 rolls
+    the policy out (the EMA weights when the run averages them, as `ExportPolicy` exports) for ``trials``
+    episodes of ``task`` at ``level`` (`cage.evaluation.evaluate_policy`, the same starts and noise every
+    time) and every rank logs:
 
     - ``eval/<task>/<level>/<stage>``: each stage's success rate (a learning curve in ``mlflow ui``);
     - ``eval/<task>/<level>/score``: their mean, the stage-wise progress (finer than one stage's rate over a

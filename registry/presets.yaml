@@ -23,7 +23,7 @@ paper:
 cpu:
   description: make demo's recipe on 2 CPU cores (a keypoint CNN standing in for DINOv2, 100 demos at 128 px, 45 minutes of training per member)
   # No pretrained DINOv2 on a CPU-only machine, and a ViT trained from scratch in an hour does not find the
-  # block (README, "Learning on 2 CPU cores"): CAGE's encoder box holds make demo's keypoint CNN and DP
+  # block (docs/learning-on-cpu.md): CAGE's encoder box holds make demo's keypoint CNN and DP
   # gets the same CNN, so the boxes after the encoder are what the table compares. Where that replaces a
   # box an experiment changes, experiment_configs puts the experiment's back. At T_o 2 (make demo's)
   # transport/cage-obs-horizon-2 trains what transport/cage trains.

@@ -1,7 +1,7 @@
 # make demo's CAGE: the CPU preset with a small keypoint CNN in the encoder box. Compose after presets/cpu.yaml:
 #   --config experiments/transport.yaml --config experiments/presets/cpu.yaml --config experiments/presets/cpu_cnn.yaml
 # No pretrained DINOv2 can be had on a CPU-only machine, and a ViT trained from scratch in an hour does not
-# learn to find the block (README, "What limits the CPU preset"); spatial-softmax keypoints over a 21 x 21
+# learn to find the block (docs/learning-on-cpu.md); spatial-softmax keypoints over a 21 x 21
 # map do. The boxes after the encoder are CAGE's: the causal perceiver (T_o latents) and the Attn-UNet.
 trainer:
   # The budget: 45 minutes. make demo's 100 demonstrations (90 train episodes) make 247 steps an epoch at

@@ -11,7 +11,8 @@ from cage.sim.scene import FINGER_CENTRE_Z, FINGER_HALF, MAX_WIDTH
 
 # x_min, x_max, y_min, y_max of the drop point (right half). The choices no camera shows before they are
 # made (where to drop, how high to lift, how to turn while carrying) vary little: a policy that sees T_o
-# frames cannot tell them apart, and wide ranges make the carry a mixture of motions it averages (README).
+# frames cannot tell them apart, and wide ranges make the carry a mixture of motions it averages
+# (docs/learning-on-cpu.md).
 DROP_REGION = (0.50, 0.56, -0.18, -0.12)
 TIP_CLEARANCE = 0.006  # m between the finger tips and the table at the grasp
 

@@ -243,6 +243,13 @@ def test_study_list_shows_members_and_presets(capsys: pytest.CaptureFixture) -> 
         and "smoke" in out
         and "experiments/ablations/no_dinov2.yaml" in out
     )
+    # One name a line, in table order: what launch/study.sbatch picks its array task's member from.
+    assert main(["study", "members", "obs-horizon", "--registry", str(ROOT / "registry")]) == 0
+    assert capsys.readouterr().out.splitlines() == [
+        "transport/cage-obs-horizon-2",
+        "transport/cage",
+        "transport/cage-obs-horizon-8",
+    ]
 
 
 # Running, resuming, reporting ----------------------------------------------------------------------
@@ -286,6 +293,93 @@ def test_study_resumes_and_refuses_a_changed_member_unless_forced(tmp_path: Path
     assert table[0] == "task,member,label,run_id,level,stage,success_rate"
     assert len(table) == 1 + 2 * 3  # one member x 2 levels x 3 stages: the superseded run is not in it
     assert all(forced.run_id in row for row in table[1:])
+
+
+def test_members_side_by_side_file_under_one_parent_and_the_table_says_what_is_missing(
+    tmp_path: Path, monkeypatch
+) -> None:
+    """Two processes running a share each (`--members`), the second starting before the first's parent
+    run was visible: both land under one parent, and the table fills in as members finish."""
+    from mlflow import MlflowClient
+
+    import cage.study.runner as runner
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    common = {"out": tmp_path / "out", "data_root": tmp_path / "data", "tracking_uri": uri}
+    stack = f"[{ROOT / 'experiments/transport.yaml'}, {TINY}]"
+    registry = write_registry(
+        tmp_path,
+        f"transport/tiny:\n  task: transport\n  method: cage\n  configs: {stack}\n  label: tiny\n"
+        f"transport/tiny-b:\n  task: transport\n  method: cage\n  configs: {stack}\n  label: tiny B\n",
+        "pair:\n  experiments: [transport/tiny, transport/tiny-b]\n  levels: [L0]\n",
+        f"smoke:\n  configs: {{cage: []}}\n  args: {json.dumps(SMOKE_ARGS)}\n"
+        "  data: {episodes: 2, image_size: 32}\n  evaluation: {trials: 1, max_steps: 4, video: false}\n",
+    )
+    with pytest.raises(StudyError, match="its members: transport/tiny, transport/tiny-b"):
+        run_study("pair", "smoke", registry=registry, members=["transport/tiny-c"], **common)
+
+    (second,) = run_study("pair", "smoke", registry=registry, members=["transport/tiny-b"], **common)
+    assert second.name == "transport/tiny-b" and second.trained
+    table = tmp_path / "out" / "pair" / "smoke" / "report" / "table.md"
+    assert "Not finished yet: transport/tiny." in table.read_text() and "| tiny B |" in table.read_text()
+
+    real_find_parent, calls = runner.find_parent, []
+
+    def not_there_yet(*args):  # the other process's parent run is not visible at the first look
+        calls.append(args)
+        return None if len(calls) == 1 else real_find_parent(*args)
+
+    monkeypatch.setattr(runner, "find_parent", not_there_yet)
+    (first,) = run_study("pair", "smoke", registry=registry, members=["transport/tiny"], **common)
+    assert first.name == "transport/tiny" and first.trained and len(calls) == 2
+
+    client = MlflowClient(uri)
+    experiment = client.get_experiment_by_name("study/pair").experiment_id
+    parents = client.search_runs([experiment], filter_string="tags.`cage.role` = 'study'")
+    assert len(parents) == 1  # the second process deleted its own parent run and filed under the first
+    children = client.search_runs(
+        [experiment], filter_string=f"tags.`mlflow.parentRunId` = '{parents[0].info.run_id}'"
+    )
+    assert {run.info.run_id for run in children} == {first.run_id, second.run_id}
+    markdown = table.read_text()
+    assert "| tiny |" in markdown and "| tiny B |" in markdown and "Not finished" not in markdown
+
+
+def test_side_by_side_members_generate_a_tasks_demonstrations_once(tmp_path: Path, monkeypatch) -> None:
+    """Members started together wait for the one generating their task's data instead of writing it too."""
+    import shutil
+    import threading
+
+    from cage.data.sources.synthetic import write_synthetic
+    from cage.study.registry import Preset
+    from cage.study.runner import ensure_data
+
+    source = tmp_path / "made"
+    write_synthetic(str(source), episodes=2, frames=6, image_size=32)
+    generated = []
+
+    def slow_generate(task, episodes, out, workers, image_size):
+        generated.append(out)
+        time.sleep(1.0)  # long enough for the other member to look for the data meanwhile
+        shutil.copytree(source, out)
+
+    monkeypatch.setattr("cage.data.sources.sim.generate", slow_generate)
+    preset = Preset("tiny", "", {}, episodes=2, image_size=32)
+    folders, errors = [], []
+
+    def member() -> None:
+        try:
+            folders.append(ensure_data("transport", preset, tmp_path / "data"))
+        except Exception as error:  # noqa: BLE001 (reported below)
+            errors.append(error)
+
+    threads = [threading.Thread(target=member) for _ in range(2)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(timeout=60)
+    assert not errors and len(generated) == 1
+    assert folders == [tmp_path / "data" / "tiny" / "transport"] * 2
 
 
 # A real MLflow server ------------------------------------------------------------------------------

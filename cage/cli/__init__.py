@@ -39,8 +39,9 @@
   policy reads its images (`cage.evaluation.replay`).
 - ``cage deploy --policy POLICY --robot sim --task transport``: the deployment runtime (`cage.deploy`): a
   fixed-rate control loop with the policy in its own process, end to end against the simulator.
-- ``cage study list | run NAME [--preset smoke|cpu|paper] | report NAME``: the experiment registry's
-  studies (`cage.study`), as nested MLflow runs, and their tables rebuilt from MLflow.
+- ``cage study list | members NAME | run NAME [--preset smoke|cpu|paper] [--members [A, B]] | report NAME``:
+  the experiment registry's studies (`cage.study`), as nested MLflow runs (a share of the members per
+  process with ``--members``), and their tables rebuilt from MLflow.
 """
 
 from __future__ import annotations
@@ -68,17 +69,19 @@ EXTRA_COMMANDS = {
     "reliance": "which inputs a policy uses: `cage reliance --ckpt POLICY --shards DIR` (offline)",
     "replay": "open-loop replay on recorded episodes: `cage replay --policy POLICY --shards DIR`",
     "deploy": "a policy on a robot, inference in its own process: `cage deploy --policy P --robot sim`",
-    "study": "registry studies: `cage study list | run NAME [--preset smoke|cpu|paper] | report NAME`",
+    "study": "registry studies: `cage study list | members NAME | run NAME [--preset smoke|cpu|paper] "
+    "[--members [A, B]] | report NAME`",
 }
 
 
 def study_main(argv: list[str]) -> int:
-    """``cage study list | run NAME [--preset P] [--force true] | report NAME [--preset P]``."""
+    """``cage study list | members NAME | run NAME [--preset P] [--force true] [--members [A, B]] |
+    report NAME [--preset P]``."""
     from jsonargparse import CLI
 
-    from cage.study import list_studies, report_study, run_study
+    from cage.study import list_studies, report_study, run_study, study_members
 
-    commands = {"list": list_studies, "run": run_study, "report": report_study}
+    commands = {"list": list_studies, "members": study_members, "run": run_study, "report": report_study}
     result = CLI(commands, args=argv, as_positional=True)
     if isinstance(result, str):
         print(result)

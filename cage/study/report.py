@@ -66,10 +66,14 @@ def study_tables(client, experiment_id: str, parent) -> list[TaskTable]:
     return list(tables.values())
 
 
-def to_markdown(tables: list[TaskTable], title: str, preset_description: str = "") -> str:
+def to_markdown(
+    tables: list[TaskTable], title: str, preset_description: str = "", unfinished: list[str] | None = None
+) -> str:
     lines = [f"# {title}", ""]
     if preset_description:  # at the cpu preset, say, the "DINOv2" rows hold a keypoint CNN
         lines += [f"Preset: {preset_description}.", ""]
+    if unfinished:  # a study run in shares, or stopped: its table is not whole yet
+        lines += [f"Not finished yet: {', '.join(unfinished)}.", ""]
     for table in tables:
         lines += [f"## {table.task}", ""]
         header = ["member"] + [f"{lvl} {stage}" for lvl in table.levels for stage in table.stages]
@@ -184,23 +188,22 @@ def report_study(
             f"run `cage study run {name} --preset {preset}`"
         )
     tables = study_tables(client, experiment.experiment_id, parent)
+    missing = [
+        m for m in parent.data.tags.get(MEMBERS, "").split(",") if m and not any(m in t.cells for t in tables)
+    ]
     title = f"Study {name} ({preset}): success rates per level and stage"
     folder = Path(out) / name / preset / "report"
     folder.mkdir(parents=True, exist_ok=True)
+    description = parent.data.tags.get(PRESET_DESCRIPTION, "")
     files = {
-        "table.md": to_markdown(tables, title, parent.data.tags.get(PRESET_DESCRIPTION, "")).encode(),
+        "table.md": to_markdown(tables, title, description, missing).encode(),
         "table.csv": to_csv(tables).encode(),
         "table.png": to_figure(tables, title),
     }
     for filename, data in files.items():
         write_atomic(folder / filename, data)
     client.log_artifacts(parent.info.run_id, str(folder), artifact_path="report")
-    missing = [
-        m for m in parent.data.tags.get(MEMBERS, "").split(",") if m and not any(m in t.cells for t in tables)
-    ]
     print(files["table.md"].decode())
-    if missing:
-        print(f"not finished yet: {', '.join(missing)}")
     print(f"report: {folder} (and artifacts 'report/' of MLflow run {parent.info.run_id})")
     return folder
 

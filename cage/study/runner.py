@@ -4,13 +4,21 @@ Re-running resumes: a member whose last run finished (trained, evaluated, logged
 fingerprint is skipped; a member whose configs or protocol changed since is an error unless ``force``,
 and its finished run is marked superseded once the new one has finished (until then the report keeps it);
 an interrupted member is trained again (a run of it left RUNNING ends KILLED).
+
+``members`` runs a share of a study, so that its members can train side by side (one per GPU or node,
+`launch/study.sbatch`) against one tracking server: every process files its members under the same
+parent run (processes that start together converge on the first parent created) and waits for whichever
+of them generates a task's demonstrations; each writes the report of what has finished when it ends.
 """
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -42,16 +50,30 @@ def experiment_name(study: str) -> str:
 
 
 def find_parent(client, experiment_id: str, study: str, preset: str):
-    """The newest parent run of ``study`` at ``preset``, or None."""
+    """The parent run of ``study`` at ``preset`` (the first created, should processes that started
+    together have made several), or None."""
     runs = client.search_runs(
         [experiment_id],
         filter_string=(
             f"tags.`{ROLE}` = 'study' and tags.`{STUDY}` = '{study}' and tags.`{PRESET}` = '{preset}'"
         ),
-        order_by=["attributes.start_time DESC"],
-        max_results=1,
+        max_results=10_000,
     )
-    return runs[0] if runs else None
+    return min(runs, key=lambda run: (run.info.start_time, run.info.run_id)) if runs else None
+
+
+def _create_parent(client, experiment_id: str, study: Study, preset: str):
+    """A new parent run, or the one another process created meanwhile (its own is deleted): two
+    processes that find no parent and both create one end up under the same."""
+    created = client.create_run(
+        experiment_id,
+        run_name=f"{study.name} ({preset})",
+        tags={ROLE: "study", STUDY: study.name, PRESET: preset, "mlflow.note.content": study.description},
+    )
+    parent = find_parent(client, experiment_id, study.name, preset)
+    if parent.info.run_id != created.info.run_id:
+        client.delete_run(created.info.run_id)
+    return parent
 
 
 def member_runs(client, experiment_id: str, parent_id: str, finished: bool = False) -> dict[str, object]:
@@ -81,6 +103,7 @@ def run_study(
     out: str | Path = "outputs/studies",
     data_root: str | Path = "data",
     tracking_uri: str | None = None,
+    members: list[str] | None = None,
 ) -> list[MemberOutcome]:
     """Train and evaluate every member of study ``name`` at ``preset``, then attach its report.
 
@@ -92,12 +115,14 @@ def run_study(
         out: training runs and evaluation reports go to ``<out>/<study>/<preset>/<member>``.
         data_root: demonstrations are generated once per task into ``<data_root>/<preset>/<task>``.
         tracking_uri: MLflow store (default: ``MLFLOW_TRACKING_URI``, else ``sqlite:///mlflow.db``).
+        members: only these of the study's members (default: all), to train members side by side in
+            several processes against one tracking server; run each member in one process at a time.
     """
     from mlflow import MlflowClient
 
     reg = load_registry(registry)
     study, chosen = reg.study(name), reg.preset(preset)
-    members = [reg.member(e, chosen, study.levels) for e in study.experiments]
+    selected = [reg.member(e, chosen, study.levels) for e in _selected(study, members)]
     uri = tracking_uri or tracking.default_tracking_uri()
     tracking.check_tracking_uri(uri)
     client = MlflowClient(tracking_uri=uri)
@@ -111,7 +136,7 @@ def run_study(
     changed = [
         f"{m.experiment.name} (fingerprint {existing[m.experiment.name].data.tags.get(FINGERPRINT)}, "
         f"now {m.fingerprint})"
-        for m in members
+        for m in selected
         if m.experiment.name in existing
         and existing[m.experiment.name].data.tags.get(STATUS) == DONE
         and existing[m.experiment.name].data.tags.get(FINGERPRINT) != m.fingerprint
@@ -122,11 +147,7 @@ def run_study(
             "Pass --force to retrain them (their old runs are kept, marked superseded)."
         )
     if parent is None:
-        parent = client.create_run(
-            experiment_id,
-            run_name=f"{name} ({preset})",
-            tags={ROLE: "study", STUDY: name, PRESET: preset, "mlflow.note.content": study.description},
-        )
+        parent = _create_parent(client, experiment_id, study, preset)
     parent_id = parent.info.run_id
     client.update_run(parent_id, status="RUNNING")
     # Tags, not params: a study may gain members or levels between two runs (params are immutable).
@@ -136,7 +157,7 @@ def run_study(
 
     outcomes = []
     try:
-        for member in members:
+        for member in selected:
             previous = existing.get(member.experiment.name)
             if previous is not None and previous.data.tags.get(STATUS) == DONE:
                 if previous.data.tags.get(FINGERPRINT) == member.fingerprint:
@@ -165,9 +186,22 @@ def run_study(
     return outcomes
 
 
+def _selected(study: Study, members: list[str] | None) -> tuple[str, ...]:
+    """The study's experiments that ``members`` names, in the study's order (all for None)."""
+    if members is None:
+        return study.experiments
+    unknown = [m for m in members if m not in study.experiments]
+    if unknown or not members:
+        raise StudyError(
+            f"study {study.name!r}: members must name some of its members, got {members}; "
+            f"its members: {', '.join(study.experiments)}"
+        )
+    return tuple(e for e in study.experiments if e in members)
+
+
 def _end_interrupted_runs(client, experiment_id: str, parent_id: str, member: str) -> None:
     """Runs of ``member`` still RUNNING before it trains again were cut off (killed, out of memory): a
-    study trains one member at a time, so none of them is live. They end KILLED, tagged failed."""
+    member trains in one process at a time, so none of them is live. They end KILLED, tagged failed."""
     runs = client.search_runs(
         [experiment_id],
         filter_string=f"tags.`mlflow.parentRunId` = '{parent_id}' and attributes.status = 'RUNNING'",
@@ -248,18 +282,22 @@ def _run_member(
 
 
 def ensure_data(task: str, preset: Preset, data_root: Path) -> Path:
-    """``<data_root>/<preset>/<task>``: generated on first use, checked against the preset afterwards."""
+    """``<data_root>/<preset>/<task>``: generated on first use, checked against the preset afterwards.
+    One process generates it; the others (members trained side by side) wait for it."""
     from cage.data.manifest import MANIFEST_NAME, load_manifest
 
     folder = data_root / preset.name / task
     manifest_path = folder / MANIFEST_NAME
-    if not manifest_path.is_file():
-        from cage.data.sources.sim import generate
+    with _exclusive(data_root / preset.name / f".{task}.lock", f"{task} demonstrations in {folder}"):
+        if not manifest_path.is_file():
+            from cage.data.sources.sim import generate
 
-        workers = max(1, min(os.cpu_count() or 1, 2, preset.episodes // 4))
-        print(f"generating {preset.episodes} {task} demonstrations at {preset.image_size} px into {folder}")
-        generate(task, preset.episodes, str(folder), workers=workers, image_size=preset.image_size)
-        return folder
+            workers = max(1, min(os.cpu_count() or 1, 2, preset.episodes // 4))
+            print(
+                f"generating {preset.episodes} {task} demonstrations at {preset.image_size} px into {folder}"
+            )
+            generate(task, preset.episodes, str(folder), workers=workers, image_size=preset.image_size)
+            return folder
     manifest = load_manifest(manifest_path)
     size = manifest["cameras"]["fixed"]["height"]
     if manifest["num_episodes"] != preset.episodes or size != preset.image_size:
@@ -269,6 +307,27 @@ def ensure_data(task: str, preset: Preset, data_root: Path) -> Path:
             f"for {preset.episodes} at {preset.image_size} px; remove {folder} to regenerate it"
         )
     return folder
+
+
+@contextmanager
+def _exclusive(lock: Path, what: str) -> Iterator[None]:
+    """Hold an exclusive lock on the file ``lock`` (created if missing; released when the process ends)."""
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    with open(lock, "a") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            print(f"waiting for another process to write the {what}")
+            fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+def study_members(name: str, registry: str | Path | None = None) -> str:
+    """The members of study ``name``, one per line (for scripts: `launch/study.sbatch`)."""
+    return "\n".join(load_registry(registry).study(name).experiments)
 
 
 def list_studies(registry: str | Path | None = None) -> str:

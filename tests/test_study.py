@@ -228,6 +228,13 @@ def test_experiment_configs_compose_last_and_shape_the_fingerprint(tmp_path: Pat
     assert plain.configs == (Path(TINY), method) and with_extra.configs == (Path(TINY), method, extra)
     assert plain.fingerprint != with_extra.fingerprint
 
+    # What a config sets shapes the fingerprint, not how it is written: a study's finished members stay
+    # finished when a comment is edited or keys are reordered, and not when a value changes.
+    method.write_text("# T_o: the paper's is 4\nmodel:\n  init_args: {obs_horizon: 2}  # make demo's\n")
+    assert registry.member("a", registry.preset("plain"), ("L0",)).fingerprint == plain.fingerprint
+    method.write_text("model:\n  init_args:\n    obs_horizon: 3\n")
+    assert registry.member("a", registry.preset("plain"), ("L0",)).fingerprint != plain.fingerprint
+
 
 def test_unknown_study_lists_the_known_ones(capsys: pytest.CaptureFixture) -> None:
     assert main(["study", "run", "ablation", "--registry", str(ROOT / "registry")]) == 2

@@ -133,8 +133,8 @@ class Registry:
             *preset.task_configs.get(exp.task, ()),
             *preset.experiment_configs.get(exp.name, ()),
         )
-        texts = [(path, path.read_bytes()) for path in configs]  # read once: parsed here, hashed below
-        selected_by = _closed_loop_task(texts)
+        parsed = [(path, _parse_config(path)) for path in configs]  # read once: checked here, hashed below
+        selected_by = _closed_loop_task(parsed)
         if selected_by not in (None, exp.task):
             raise RegistryError(
                 f"{self.root / PRESETS_FILE}: preset {preset.name!r} selects checkpoints of experiment "
@@ -143,9 +143,11 @@ class Registry:
             )
         trials = preset.trials if preset.trials is not None else exp.trials
         digest = hashlib.sha256()
-        for path, text in texts:
+        for path, config in parsed:  # what the configs set, not how: a comment or a reordering keeps it
             name = os.path.relpath(path, self.root.parent)
-            digest.update(name.encode() + b"\0" + text + b"\0")
+            digest.update(
+                name.encode() + b"\0" + json.dumps(config, sort_keys=True, default=str).encode() + b"\0"
+            )
         protocol = {
             "args": preset.args, "task": exp.task,
             "episodes": preset.episodes, "image_size": preset.image_size,
@@ -170,16 +172,20 @@ class Registry:
         )
 
 
-def _closed_loop_task(texts: Sequence[tuple[Path, bytes]]) -> str | None:
+def _parse_config(path: Path) -> Any:
+    """A config file's contents; one that is not YAML is a RegistryError naming it."""
+    try:
+        return yaml.safe_load(path.read_bytes()) or {}
+    except yaml.YAMLError as error:
+        raise RegistryError(f"{path}: not valid YAML ({error})") from None
+
+
+def _closed_loop_task(configs: Sequence[tuple[Path, Any]]) -> str | None:
     """The task whose closed-loop success `ClosedLoopSuccess` selects checkpoints by in a composed config
     stack ((path, contents) in order; the last config that sets ``trainer.callbacks`` holds the list);
     None without one."""
     task = None
-    for path, text in texts:
-        try:
-            config = yaml.safe_load(text) or {}
-        except yaml.YAMLError as error:
-            raise RegistryError(f"{path}: not valid YAML ({error})") from None
+    for _, config in configs:
         callbacks = ((config if isinstance(config, dict) else {}).get("trainer") or {}).get("callbacks")
         if callbacks is None:
             continue

@@ -6,9 +6,12 @@
 #   args:       extra `cage fit` arguments, for every member
 #   data:       the demonstrations each task is trained on (generated once into data/<preset>/<task>)
 #   evaluation: overrides of the experiments' protocol (trials, max_steps, video, inference_interval)
+# Every member trains on one device (Lightning's DDP would re-run `cage study run` in each rank); members
+# run side by side with `cage study run NAME --members [...]` (launch/study.sbatch: one GPU a member).
 
 paper:
   description: the paper's configuration (DINOv2-L, 224 px, 500 epochs); a GPU per member
+  # At batch 16 on the member's GPU (the paper: 16 on each of 4 GPUs, 64 in all).
   # Checkpoints and the registry's best alias selected by closed-loop success (every 50 epochs, 6 trials at
   # L0), where a GPU makes the rollouts cheap against the training: in each experiment's own task (the
   # registry refuses a stack that would select a task's checkpoints by another task's success).

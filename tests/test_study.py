@@ -352,6 +352,30 @@ def test_members_side_by_side_file_under_one_parent_and_the_table_says_what_is_m
     assert "| tiny |" in markdown and "| tiny B |" in markdown and "Not finished" not in markdown
 
 
+def test_a_member_trains_on_one_device_whatever_its_preset_asks(tmp_path: Path, monkeypatch) -> None:
+    """Lightning's DDP would start each other rank by running `cage study run` again: a member's fit gets
+    one device, after everything else on its command line."""
+    launched = []
+
+    class Launched(Exception):
+        pass
+
+    def fake_cli(args):
+        launched.append(args)
+        raise Launched
+
+    monkeypatch.setattr("cage.training.CageCLI", fake_cli)
+    registry = tiny_registry(tmp_path, [*SMOKE_ARGS, "--trainer.devices=4", "--trainer.num_nodes=2"])
+    with pytest.raises(Launched):
+        run_study(
+            "tiny", "smoke", registry=registry, out=tmp_path / "out", data_root=tmp_path / "data",
+            tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}",
+        )  # fmt: skip
+    (args,) = launched
+    devices = [a for a in args if a.startswith(("--trainer.devices", "--trainer.num_nodes"))]
+    assert devices[-2:] == ["--trainer.devices=1", "--trainer.num_nodes=1"] and args[-2:] == devices[-2:]
+
+
 def test_side_by_side_members_generate_a_tasks_demonstrations_once(tmp_path: Path, monkeypatch) -> None:
     """Members started together wait for the one generating their task's data instead of writing it too."""
     import shutil

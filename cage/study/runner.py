@@ -32,6 +32,11 @@ ROLE, STUDY, PRESET, MEMBER, STATUS, FINGERPRINT = (
 MEMBERS, LEVELS, STAGES = (f"{tracking.TAG}{k}" for k in ("members", "levels", "stages"))
 PRESET_DESCRIPTION = f"{tracking.TAG}preset_description"  # what the table's rows hold at this preset
 DONE, SUPERSEDED = "done", "superseded"
+# A member trains in this process on one device, whatever its configs say: Lightning's DDP would start
+# every other rank by running this process's command line again, the whole `cage study run`. Members
+# scale out side by side instead (``members``, launch/study.sbatch); one experiment on several GPUs is a
+# `cage fit` (launch/torchrun.sh).
+ONE_DEVICE = ("--trainer.devices=1", "--trainer.num_nodes=1")
 
 
 class StudyError(RuntimeError):
@@ -245,7 +250,7 @@ def _run_member(
     args = [
         "fit", *(f"--config={p}" for p in member.configs), f"--data.shards={shards}",
         f"--trainer.default_root_dir={folder / 'runs'}", f"--trainer.logger={json.dumps(logger)}",
-        *member.args,
+        *member.args, *ONE_DEVICE,
     ]  # fmt: skip
     try:
         with warnings.catch_warnings():

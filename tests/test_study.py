@@ -52,6 +52,19 @@ def tiny_registry(root: Path, preset_args: list[str]) -> Path:
     )
 
 
+def pair_registry(root: Path) -> Path:
+    """Two members, both the tiny CAGE (labels "tiny" and "tiny B"), in study ``pair`` at L0."""
+    stack = f"[{ROOT / 'experiments/transport.yaml'}, {TINY}]"
+    return write_registry(
+        root,
+        f"transport/tiny:\n  task: transport\n  method: cage\n  configs: {stack}\n  label: tiny\n"
+        f"transport/tiny-b:\n  task: transport\n  method: cage\n  configs: {stack}\n  label: tiny B\n",
+        "pair:\n  experiments: [transport/tiny, transport/tiny-b]\n  levels: [L0]\n",
+        f"smoke:\n  configs: {{cage: []}}\n  args: {json.dumps(SMOKE_ARGS)}\n"
+        "  data: {episodes: 2, image_size: 32}\n  evaluation: {trials: 1, max_steps: 4, video: false}\n",
+    )
+
+
 # Registry ------------------------------------------------------------------------------------------
 
 
@@ -313,15 +326,7 @@ def test_members_side_by_side_file_under_one_parent_and_the_table_says_what_is_m
 
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     common = {"out": tmp_path / "out", "data_root": tmp_path / "data", "tracking_uri": uri}
-    stack = f"[{ROOT / 'experiments/transport.yaml'}, {TINY}]"
-    registry = write_registry(
-        tmp_path,
-        f"transport/tiny:\n  task: transport\n  method: cage\n  configs: {stack}\n  label: tiny\n"
-        f"transport/tiny-b:\n  task: transport\n  method: cage\n  configs: {stack}\n  label: tiny B\n",
-        "pair:\n  experiments: [transport/tiny, transport/tiny-b]\n  levels: [L0]\n",
-        f"smoke:\n  configs: {{cage: []}}\n  args: {json.dumps(SMOKE_ARGS)}\n"
-        "  data: {episodes: 2, image_size: 32}\n  evaluation: {trials: 1, max_steps: 4, video: false}\n",
-    )
+    registry = pair_registry(tmp_path)
     with pytest.raises(StudyError, match="its members: transport/tiny, transport/tiny-b"):
         run_study("pair", "smoke", registry=registry, members=["transport/tiny-c"], **common)
 
@@ -350,6 +355,45 @@ def test_members_side_by_side_file_under_one_parent_and_the_table_says_what_is_m
     assert {run.info.run_id for run in children} == {first.run_id, second.run_id}
     markdown = table.read_text()
     assert "| tiny |" in markdown and "| tiny B |" in markdown and "Not finished" not in markdown
+
+
+def test_the_study_run_ends_with_the_last_side_by_side_share(tmp_path: Path, monkeypatch) -> None:
+    """A share that ends while another process's member is still evaluating leaves the parent RUNNING;
+    the last share to end sets it, FAILED while a member's newest run failed, else FINISHED."""
+    from mlflow import MlflowClient
+
+    import cage.evaluation
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    common = {"out": tmp_path / "out", "data_root": tmp_path / "data", "tracking_uri": uri}
+    registry = pair_registry(tmp_path)
+    client = MlflowClient(uri)
+
+    def parent_status() -> str:
+        experiment = client.get_experiment_by_name("study/pair").experiment_id
+        (parent,) = client.search_runs([experiment], filter_string="tags.`cage.role` = 'study'")
+        return parent.info.status
+
+    real_evaluate, seen = cage.evaluation.evaluate, []
+
+    def out_of_memory(args):
+        raise RuntimeError("oom")
+
+    def other_share_ends_meanwhile(*args, **kwargs):  # transport/tiny is evaluating: tiny-b's share runs
+        with monkeypatch.context() as patch:
+            patch.setattr("cage.training.CageCLI", out_of_memory)
+            with pytest.raises(RuntimeError, match="oom"):
+                run_study("pair", "smoke", registry=registry, members=["transport/tiny-b"], **common)
+        seen.append(parent_status())
+        return real_evaluate(*args, **kwargs)
+
+    with monkeypatch.context() as patch:
+        patch.setattr(cage.evaluation, "evaluate", other_share_ends_meanwhile)
+        run_study("pair", "smoke", registry=registry, members=["transport/tiny"], **common)
+    assert seen == ["RUNNING"]  # the failed share did not end the study under the member evaluating
+    assert parent_status() == "FAILED"  # the last share saw tiny-b's failed run
+    run_study("pair", "smoke", registry=registry, members=["transport/tiny-b"], **common)
+    assert parent_status() == "FINISHED"
 
 
 def test_a_member_trains_on_one_device_whatever_its_preset_asks(tmp_path: Path, monkeypatch) -> None:

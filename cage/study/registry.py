@@ -134,7 +134,7 @@ class Registry:
             *preset.experiment_configs.get(exp.name, ()),
         )
         parsed = [(path, _parse_config(path)) for path in configs]  # read once: checked here, hashed below
-        selected_by = _closed_loop_task(parsed)
+        selected_by = _closed_loop_task([config for _, config in parsed])
         if selected_by not in (None, exp.task):
             raise RegistryError(
                 f"{self.root / PRESETS_FILE}: preset {preset.name!r} selects checkpoints of experiment "
@@ -180,12 +180,12 @@ def _parse_config(path: Path) -> Any:
         raise RegistryError(f"{path}: not valid YAML ({error})") from None
 
 
-def _closed_loop_task(configs: Sequence[tuple[Path, Any]]) -> str | None:
+def _closed_loop_task(configs: Sequence[Any]) -> str | None:
     """The task whose closed-loop success `ClosedLoopSuccess` selects checkpoints by in a composed config
-    stack ((path, contents) in order; the last config that sets ``trainer.callbacks`` holds the list);
-    None without one."""
+    stack (parsed configs in order; the last that sets ``trainer.callbacks`` holds the list); None without
+    one."""
     task = None
-    for _, config in configs:
+    for config in configs:
         callbacks = ((config if isinstance(config, dict) else {}).get("trainer") or {}).get("callbacks")
         if callbacks is None:
             continue

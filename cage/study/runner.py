@@ -8,7 +8,8 @@ an interrupted member is trained again (a run of it left RUNNING ends KILLED).
 ``members`` runs a share of a study, so that its members can train side by side (one per GPU or node,
 `launch/study.sbatch`) against one tracking server: every process files its members under the same
 parent run (processes that start together converge on the first parent created) and waits for whichever
-of them generates a task's demonstrations; each writes the report of what has finished when it ends.
+of them generates a task's demonstrations; each writes the report of what has finished when it ends,
+and the parent run ends with the last of them.
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ ROLE, STUDY, PRESET, MEMBER, STATUS, FINGERPRINT = (
 )
 MEMBERS, LEVELS, STAGES = (f"{tracking.TAG}{k}" for k in ("members", "levels", "stages"))
 PRESET_DESCRIPTION = f"{tracking.TAG}preset_description"  # what the table's rows hold at this preset
-DONE, SUPERSEDED = "done", "superseded"
+TRAINING, EVALUATING, DONE, FAILED, SUPERSEDED = "training", "evaluating", "done", "failed", "superseded"
 # A member trains in this process on one device, whatever its configs say: Lightning's DDP would start
 # every other rank by running this process's command line again, the whole `cage study run`. Members
 # scale out side by side instead (``members``, launch/study.sbatch); one experiment on several GPUs is a
@@ -185,10 +186,25 @@ def run_study(
 
         report_study(name, preset, out=out, tracking_uri=uri)
     except BaseException:
-        client.set_terminated(parent_id, status="FAILED")
+        _end_share(client, experiment_id, parent_id, study, failed=True)
         raise
-    client.set_terminated(parent_id, status="FINISHED")
+    _end_share(client, experiment_id, parent_id, study, failed=False)
     return outcomes
+
+
+def _end_share(client, experiment_id: str, parent_id: str, study: Study, failed: bool) -> None:
+    """The parent run's status once this process's share has ended: it stays RUNNING while a member of
+    another process is training or evaluating (that process sets it when it ends: each tags its own
+    members before it looks at the others', so the last to end sees them all), else FAILED if this share
+    failed or a member's newest run did, else FINISHED (the report lists members never run)."""
+    states = [
+        run.data.tags.get(STATUS)
+        for member, run in member_runs(client, experiment_id, parent_id).items()
+        if member in study.experiments
+    ]
+    if any(state in (TRAINING, EVALUATING) for state in states):
+        return
+    client.set_terminated(parent_id, status="FAILED" if failed or FAILED in states else "FINISHED")
 
 
 def _selected(study: Study, members: list[str] | None) -> tuple[str, ...]:
@@ -214,7 +230,7 @@ def _end_interrupted_runs(client, experiment_id: str, parent_id: str, member: st
     )
     for run in runs:
         if run.data.tags.get(MEMBER) == member:
-            client.set_tag(run.info.run_id, STATUS, "failed")
+            client.set_tag(run.info.run_id, STATUS, FAILED)
             client.set_terminated(run.info.run_id, status="KILLED")
 
 
@@ -234,7 +250,7 @@ def _run_member(
         tags={
             "mlflow.parentRunId": parent_id, ROLE: "member", STUDY: study.name, PRESET: preset.name,
             MEMBER: exp.name, f"{tracking.TAG}experiment": exp.name, FINGERPRINT: member.fingerprint,
-            STATUS: "training", f"{tracking.TAG}task": exp.task, f"{tracking.TAG}label": exp.label,
+            STATUS: TRAINING, f"{tracking.TAG}task": exp.task, f"{tracking.TAG}label": exp.label,
         },
     )  # fmt: skip
     run_id = run.info.run_id
@@ -259,7 +275,7 @@ def _run_member(
         export = next(c for c in cli.trainer.callbacks if isinstance(c, ExportPolicy)).export_dir
         if export is None:
             raise StudyError(f"{exp.name}: training ended without an exported policy")
-        client.set_tag(run_id, STATUS, "evaluating")
+        client.set_tag(run_id, STATUS, EVALUATING)
         print(
             f"[{study.name}] {exp.name}: evaluating at {', '.join(study.levels)} "
             f"({member.trials} trials each)"
@@ -279,7 +295,7 @@ def _run_member(
         )
         client.set_tag(run_id, STAGES, ",".join(results["stages"]))
     except BaseException:
-        client.set_tag(run_id, STATUS, "failed")
+        client.set_tag(run_id, STATUS, FAILED)
         client.set_terminated(run_id, status="FAILED")
         raise
     client.set_tag(run_id, STATUS, DONE)

@@ -59,11 +59,13 @@ bench: install
 # The paper's ablation table (CAGE, - Attn-UNet, - Perceiver, - DINOv2, DP on Transport at L0 and the
 # three L1 shifts): trains and evaluates every member as nested MLflow runs, then writes the table.
 # Re-running resumes. PRESET=smoke runs the grid in minutes; PRESET=paper is the paper's size (GPU).
-# MEMBERS='[transport/dp]' runs a share of them (the table lists the rest as not finished yet).
+# MEMBERS='[transport/dp]' runs a share of them (the table lists the rest as not finished yet);
+# SEEDS='[0, 1, 2]' trains each once per seed (the table: mean and standard deviation).
 PRESET ?= cpu
 MEMBERS ?=
+SEEDS ?=
 ablations: install
-	$(CAGE) study run ablations --preset $(PRESET) $(if $(MEMBERS),--members '$(MEMBERS)')
+	$(CAGE) study run ablations --preset $(PRESET) $(if $(MEMBERS),--members '$(MEMBERS)') $(if $(SEEDS),--seeds '$(SEEDS)')
 
 # MLflow's UI over the default store, on http://127.0.0.1:5000 (compare runs, charts, artifacts).
 ui: install

@@ -396,6 +396,93 @@ def test_the_study_run_ends_with_the_last_side_by_side_share(tmp_path: Path, mon
     assert parent_status() == "FINISHED"
 
 
+def test_seeds_train_replicates_that_the_report_averages(tmp_path: Path) -> None:
+    """``seeds``: one run per seed, tagged and foldered apart; seeds already finished are skipped (a run
+    without a seed tag counts as its configs' seed, 42 here); another process's live seed is left alone;
+    the table shows each member's mean and standard deviation, the CSV every run."""
+    from mlflow import MlflowClient
+
+    from cage.study.report import TaskTable
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    common = {"out": tmp_path / "out", "data_root": tmp_path / "data", "tracking_uri": uri}
+    registry = tiny_registry(tmp_path, SMOKE_ARGS)
+    client = MlflowClient(uri)
+    with pytest.raises(StudyError, match="seeds must be distinct integers, got \\[1, 1\\]"):
+        run_study("tiny", "smoke", registry=registry, seeds=[1, 1], **common)
+
+    (default,) = run_study("tiny", "smoke", registry=registry, **common)
+    assert client.get_run(default.run_id).data.tags["cage.seed"] == "42"  # transport.yaml's seed_everything
+    client.delete_tag(default.run_id, "cage.seed")  # as a run made before studies had seeds
+    parent = client.get_run(default.run_id).data.tags["mlflow.parentRunId"]
+    live = client.create_run(  # another process training seed 8 right now
+        client.get_run(parent).info.experiment_id,
+        tags={"mlflow.parentRunId": parent, "cage.member": "transport/tiny", "cage.seed": "8",
+              "cage.status": "training"},
+    ).info.run_id  # fmt: skip
+
+    outcomes = run_study("tiny", "smoke", registry=registry, seeds=[42, 7], **common)
+    assert [(o.seed, o.trained) for o in outcomes] == [(42, False), (7, True)]
+    assert outcomes[0].run_id == default.run_id
+    seven = client.get_run(outcomes[1].run_id).data
+    assert seven.tags["cage.seed"] == "7" and seven.params["seed_everything"] == "7"
+    assert (tmp_path / "out/tiny/smoke/transport_tiny/seed-7/evaluation/results.json").is_file()
+    assert client.get_run(live).info.status == "RUNNING"  # not taken for an interrupted run of seed 7
+    assert client.get_run(parent).info.status == "RUNNING"  # ends with the share training seed 8
+
+    report = tmp_path / "out" / "tiny" / "smoke" / "report"
+    rows = (report / "table.csv").read_text().splitlines()
+    assert rows[0] == "task,member,label,run_id,seed,level,stage,success_rate"
+    assert len(rows) == 1 + 2 * 2 * 3  # two runs x two levels x three stages
+    assert {row.split(",")[4] for row in rows[1:]} == {"42", "7"}  # the untagged run got its seed's tag
+    markdown = (report / "table.md").read_text()
+    assert "Mean ± standard deviation" in markdown and "| tiny CAGE (seeds 7, 42) |" in markdown
+    assert markdown.count(" ± ") == 1 + 2 * 3  # the note, and every cell of the one row
+
+    table = TaskTable("transport", ["L0"], ["reach"], runs={"m": [("0", "a"), ("1", "b"), ("2", "c")]})
+    table.rates["m"] = [{("L0", "reach"): r} for r in (1.0, 0.0, 0.5)]
+    assert table.cell("m", "L0", "reach") == (0.5, 0.5)  # mean, sample standard deviation
+    table.rates["m"] = [{("L0", "reach"): None}, {("L0", "reach"): 0.25}, {("L0", "reach"): None}]
+    assert table.cell("m", "L0", "reach") == (0.25, None)  # one run evaluated it
+
+
+@pytest.mark.parametrize(
+    ("task", "seeds", "expected"),
+    [
+        (1, "", ["--members", "[transport/b]"]),
+        (4, "42 0 1", ["--members", "[transport/b]", "--seeds", "[0]"]),  # member 4 // 3, seed 4 % 3
+        (0, "42 0 1", ["--members", "[transport/a]", "--seeds", "[42]"]),
+        (6, "42 0 1", None),  # past the last member's seeds
+    ],
+)
+def test_the_slurm_array_task_picks_its_member_and_seed(
+    tmp_path: Path, task: int, seeds: str, expected: list[str] | None
+) -> None:
+    """launch/study.sbatch: array task i runs member i // len(SEEDS) at seed i % len(SEEDS)."""
+    cage = tmp_path / ".venv" / "bin" / "cage"
+    cage.parent.mkdir(parents=True)
+    cage.write_text(
+        "#!/usr/bin/env bash\n"
+        'if [[ $2 == members ]]; then printf "transport/a\\ntransport/b\\n"; else printf "%s\\n" "$@"; fi\n'
+    )
+    cage.chmod(0o755)
+    env = {
+        **os.environ,
+        "SLURM_ARRAY_TASK_ID": str(task),
+        "SEEDS": seeds,
+        "MLFLOW_TRACKING_URI": "http://h:1",
+    }
+    done = subprocess.run(
+        ["bash", str(ROOT / "launch" / "study.sbatch"), "ablations", "paper"],
+        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=30,
+    )  # fmt: skip
+    if expected is None:
+        assert done.returncode == 2 and "fewer members" in done.stderr
+        return
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split("\n")[:-1] == ["study", "run", "ablations", "--preset", "paper", *expected]
+
+
 def test_a_member_trains_on_one_device_whatever_its_preset_asks(tmp_path: Path, monkeypatch) -> None:
     """Lightning's DDP would start each other rank by running `cage study run` again: a member's fit gets
     one device, after everything else on its command line."""

@@ -39,9 +39,10 @@
   policy reads its images (`cage.evaluation.replay`).
 - ``cage deploy --policy POLICY --robot sim --task transport``: the deployment runtime (`cage.deploy`): a
   fixed-rate control loop with the policy in its own process, end to end against the simulator.
-- ``cage study list | members NAME | run NAME [--preset smoke|cpu|paper] [--members [A, B]] | report NAME``:
-  the experiment registry's studies (`cage.study`), as nested MLflow runs (a share of the members per
-  process with ``--members``), and their tables rebuilt from MLflow.
+- ``cage study list | members NAME | run NAME [--preset smoke|cpu|paper] [--members [A, B]] [--seeds [0, 1]]
+  | report NAME``: the experiment registry's studies (`cage.study`), as nested MLflow runs (a share of the
+  members per process with ``--members``, a run per seed with ``--seeds``), and their tables rebuilt
+  from MLflow.
 """
 
 from __future__ import annotations
@@ -70,13 +71,13 @@ EXTRA_COMMANDS = {
     "replay": "open-loop replay on recorded episodes: `cage replay --policy POLICY --shards DIR`",
     "deploy": "a policy on a robot, inference in its own process: `cage deploy --policy P --robot sim`",
     "study": "registry studies: `cage study list | members NAME | run NAME [--preset smoke|cpu|paper] "
-    "[--members [A, B]] | report NAME`",
+    "[--members [A, B]] [--seeds [0, 1, 2]] | report NAME`",
 }
 
 
 def study_main(argv: list[str]) -> int:
-    """``cage study list | members NAME | run NAME [--preset P] [--force true] [--members [A, B]] |
-    report NAME [--preset P]``."""
+    """``cage study list | members NAME | run NAME [--preset P] [--force true] [--members [A, B]]
+    [--seeds [0, 1]] | report NAME [--preset P]``."""
     from jsonargparse import CLI
 
     from cage.study import list_studies, report_study, run_study, study_members

@@ -94,7 +94,8 @@ class Member:
     video: bool
     inference_interval: int  # control steps between two predictions in evaluation
     ensemble: Mapping[str, Any]  # `cage evaluate`'s ensemble_horizon / ensemble_k the experiment sets
-    fingerprint: str = field(compare=False)
+    fingerprint: str = field(compare=False)  # the same for every seed: a study's seeds are replicates
+    seed: int | None = None  # the configs' seed_everything (None: Lightning draws one); a study's --seeds
 
 
 @dataclass(frozen=True)
@@ -169,6 +170,7 @@ class Registry:
             inference_interval=interval,
             ensemble=ensemble,
             fingerprint=digest.hexdigest()[:16],
+            seed=_configured_seed([config for _, config in parsed]),
         )
 
 
@@ -178,6 +180,15 @@ def _parse_config(path: Path) -> Any:
         return yaml.safe_load(path.read_bytes()) or {}
     except yaml.YAMLError as error:
         raise RegistryError(f"{path}: not valid YAML ({error})") from None
+
+
+def _configured_seed(configs: Sequence[Any]) -> int | None:
+    """``seed_everything`` of a composed config stack (the last config that sets it) when it is a number."""
+    seed = None
+    for config in configs:
+        if isinstance(config, dict) and "seed_everything" in config:
+            seed = config["seed_everything"]
+    return seed if isinstance(seed, int) and not isinstance(seed, bool) else None
 
 
 def _closed_loop_task(configs: Sequence[Any]) -> str | None:

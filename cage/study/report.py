@@ -1,24 +1,25 @@
 """`cage study report`: a study's table rebuilt from MLflow alone, laid out like the paper's tables.
 
-Rows are members (in study order), columns are stages grouped by level; one table per task. Written as
-markdown, CSV and a PNG figure, and attached to the study's parent run under ``report/``.
+Rows are members (in study order), columns are stages grouped by level; one table per task. A member
+trained with several seeds (`cage study run --seeds`) shows their mean and standard deviation; the CSV
+holds every run's rates. Written as markdown, CSV and a PNG figure, and attached to the study's parent
+run under ``report/``.
 """
 
 from __future__ import annotations
 
 import csv
 import io
+import statistics
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from cage import tracking
 from cage.study.runner import (
-    DONE,
     LEVELS,
     MEMBERS,
     PRESET_DESCRIPTION,
     STAGES,
-    STATUS,
     StudyError,
     experiment_name,
     find_parent,
@@ -31,14 +32,23 @@ REPORT_FILES = ("table.md", "table.csv", "table.png")
 
 @dataclass
 class TaskTable:
-    """Success rates of one task: ``cells[member][(level, stage)]`` (None: not evaluated)."""
+    """Success rates of one task: ``rates[member][i][(level, stage)]`` of the member's i-th run (one run
+    per seed, ``runs[member][i]`` = (seed, run id); a rate is None where it was not evaluated)."""
 
     task: str
     levels: list[str]
     stages: list[str]
     rows: list[tuple[str, str]] = field(default_factory=list)  # (member, label)
-    cells: dict[str, dict[tuple[str, str], float | None]] = field(default_factory=dict)
-    run_ids: dict[str, str] = field(default_factory=dict)
+    runs: dict[str, list[tuple[str | None, str]]] = field(default_factory=dict)
+    rates: dict[str, list[dict[tuple[str, str], float | None]]] = field(default_factory=dict)
+
+    def cell(self, member: str, level: str, stage: str) -> tuple[float | None, float | None]:
+        """(mean, standard deviation) of a member's rate over its runs; (None, None) where none has it, the
+        deviation None for one run."""
+        values = [v for run in self.rates[member] if (v := run[(level, stage)]) is not None]
+        if not values:
+            return None, None
+        return statistics.fmean(values), statistics.stdev(values) if len(values) > 1 else None
 
 
 def study_tables(client, experiment_id: str, parent) -> list[TaskTable]:
@@ -46,24 +56,36 @@ def study_tables(client, experiment_id: str, parent) -> list[TaskTable]:
     members, levels, stage_filter = (
         [v for v in parent.data.tags.get(key, "").split(",") if v] for key in (MEMBERS, LEVELS, STAGES)
     )
-    runs = member_runs(client, experiment_id, parent.info.run_id, finished=True)
+    by_member: dict[str, list[tuple[str | None, object]]] = {}
+    for (member, seed), run in member_runs(client, experiment_id, parent.info.run_id, finished=True).items():
+        by_member.setdefault(member, []).append((seed, run))
     tables: dict[str, TaskTable] = {}
     for member in members:
-        run = runs.get(member)
-        if run is None or run.data.tags.get(STATUS) != DONE:
+        runs = sorted(by_member.get(member, []), key=lambda item: _seed_order(item[0]))
+        if not runs:
             continue
-        tags, metrics = run.data.tags, run.data.metrics
+        tags = runs[0][1].data.tags
         task = tags.get(f"{tracking.TAG}task", "")
         stages = stage_filter or [s for s in tags.get(STAGES, "").split(",") if s]
         table = tables.setdefault(task, TaskTable(task, levels, stages))
         table.rows.append((member, tags.get(f"{tracking.TAG}label", member)))
-        table.run_ids[member] = run.info.run_id
-        table.cells[member] = {
-            (level, stage): metrics.get(tracking.metric_key("eval", task, level, stage))
-            for level in levels
-            for stage in table.stages
-        }
+        table.runs[member] = [(seed, run.info.run_id) for seed, run in runs]
+        table.rates[member] = [
+            {
+                (level, stage): run.data.metrics.get(tracking.metric_key("eval", task, level, stage))
+                for level in levels
+                for stage in table.stages
+            }
+            for _, run in runs
+        ]
     return list(tables.values())
+
+
+def _seed_order(seed: str | None) -> tuple[int, int, str]:
+    """Untagged runs first, then seeds by number."""
+    if seed is None:
+        return (0, 0, "")
+    return (1, int(seed), "") if seed.lstrip("-").isdigit() else (2, 0, seed)
 
 
 def to_markdown(
@@ -74,14 +96,16 @@ def to_markdown(
         lines += [f"Preset: {preset_description}.", ""]
     if unfinished:  # a study run in shares, or stopped: its table is not whole yet
         lines += [f"Not finished yet: {', '.join(unfinished)}.", ""]
+    if any(len(runs) > 1 for table in tables for runs in table.runs.values()):
+        lines += ["Mean ± standard deviation over the seeds a row names.", ""]
     for table in tables:
         lines += [f"## {table.task}", ""]
         header = ["member"] + [f"{lvl} {stage}" for lvl in table.levels for stage in table.stages]
         lines.append("| " + " | ".join(header) + " |")
         lines.append("|" + "---|" * len(header))
         for member, label in table.rows:
-            cells = [_fmt(table.cells[member][(lvl, s)]) for lvl in table.levels for s in table.stages]
-            lines.append("| " + " | ".join([label, *cells]) + " |")
+            cells = [_fmt(*table.cell(member, lvl, s)) for lvl in table.levels for s in table.stages]
+            lines.append("| " + " | ".join([_row_label(label, table.runs[member]), *cells]) + " |")
         lines.append("")
     return "\n".join(lines)
 
@@ -89,23 +113,15 @@ def to_markdown(
 def to_csv(tables: list[TaskTable]) -> str:
     buffer = io.StringIO()
     writer = csv.writer(buffer, lineterminator="\n")
-    writer.writerow(["task", "member", "label", "run_id", "level", "stage", "success_rate"])
+    writer.writerow(["task", "member", "label", "run_id", "seed", "level", "stage", "success_rate"])
     for table in tables:
         for member, label in table.rows:
-            for level in table.levels:
-                for stage in table.stages:
-                    value = table.cells[member][(level, stage)]
-                    writer.writerow(
-                        [
-                            table.task,
-                            member,
-                            label,
-                            table.run_ids[member],
-                            level,
-                            stage,
-                            "" if value is None else f"{value:.4f}",
-                        ]
-                    )
+            for (seed, run_id), rates in zip(table.runs[member], table.rates[member], strict=True):
+                for level in table.levels:
+                    for stage in table.stages:
+                        value = rates[(level, stage)]
+                        rate = "" if value is None else f"{value:.4f}"
+                        writer.writerow([table.task, member, label, run_id, seed or "", level, stage, rate])
     return buffer.getvalue()
 
 
@@ -123,24 +139,17 @@ def to_figure(tables: list[TaskTable], title: str) -> bytes:
                              gridspec_kw={"height_ratios": heights})  # fmt: skip
     for ax, table in zip(axes[:, 0], tables, strict=False):
         columns = [(lvl, s) for lvl in table.levels for s in table.stages]
-        values = np.array(
-            [
-                [np.nan if table.cells[m][c] is None else table.cells[m][c] for c in columns]
-                for m, _ in table.rows
-            ]
-        ).reshape(len(table.rows), len(columns))
+        cells = [[table.cell(m, *c) for c in columns] for m, _ in table.rows]
+        values = np.array([[np.nan if mean is None else mean for mean, _ in row] for row in cells]).reshape(
+            len(table.rows), len(columns)
+        )
         ax.imshow(np.ma.masked_invalid(values), cmap="Greens", vmin=0, vmax=1.25, aspect="auto")
-        for i in range(values.shape[0]):
-            for j in range(values.shape[1]):
-                ax.text(
-                    j,
-                    i,
-                    "–" if np.isnan(values[i, j]) else f"{values[i, j]:.2f}",
-                    ha="center",
-                    va="center",
-                    fontsize=9,
-                )
-        ax.set_yticks(range(len(table.rows)), [label for _, label in table.rows])
+        for i, row in enumerate(cells):
+            for j, (mean, spread) in enumerate(row):
+                text = "–" if mean is None else f"{mean:.2f}" + ("" if spread is None else f"\n±{spread:.2f}")
+                ax.text(j, i, text, ha="center", va="center", fontsize=9 if spread is None else 7)
+        labels = [_row_label(label, table.runs[m]) for m, label in table.rows]
+        ax.set_yticks(range(len(table.rows)), labels)
         ax.set_xticks(range(len(columns)), [s for _, s in columns], fontsize=8)
         ax.xaxis.tick_top()  # stage names under their level, as the paper's two header rows
         ax.tick_params(length=0)
@@ -189,7 +198,7 @@ def report_study(
         )
     tables = study_tables(client, experiment.experiment_id, parent)
     missing = [
-        m for m in parent.data.tags.get(MEMBERS, "").split(",") if m and not any(m in t.cells for t in tables)
+        m for m in parent.data.tags.get(MEMBERS, "").split(",") if m and not any(m in t.runs for t in tables)
     ]
     title = f"Study {name} ({preset}): success rates per level and stage"
     folder = Path(out) / name / preset / "report"
@@ -208,5 +217,14 @@ def report_study(
     return folder
 
 
-def _fmt(value: float | None) -> str:
-    return "–" if value is None else f"{value:.2f}"
+def _fmt(mean: float | None, spread: float | None) -> str:
+    if mean is None:
+        return "–"
+    return f"{mean:.2f}" if spread is None else f"{mean:.2f} ± {spread:.2f}"
+
+
+def _row_label(label: str, runs: list[tuple[str | None, str]]) -> str:
+    """A member's label, with its seeds where it has several runs."""
+    if len(runs) < 2:
+        return label
+    return f"{label} (seeds {', '.join(seed or 'unrecorded' for seed, _ in runs)})"

@@ -5,6 +5,9 @@ fingerprint is skipped; a member whose configs or protocol changed since is an e
 and its finished run is marked superseded once the new one has finished (until then the report keeps it);
 an interrupted member is trained again (a run of it left RUNNING ends KILLED).
 
+``seeds`` trains each member once per seed, replicates the report averages; seeds added to a finished
+study train only the new ones (a run made before studies had seeds counts as its configs' seed).
+
 ``members`` runs a share of a study, so that its members can train side by side (one per GPU or node,
 `launch/study.sbatch`) against one tracking server: every process files its members under the same
 parent run (processes that start together converge on the first parent created) and waits for whichever
@@ -27,8 +30,8 @@ from cage import tracking
 from cage.study.registry import Member, Preset, Registry, Study, load_registry
 from cage.utils import safe_file_name
 
-ROLE, STUDY, PRESET, MEMBER, STATUS, FINGERPRINT = (
-    f"{tracking.TAG}{k}" for k in ("role", "study", "preset", "member", "status", "fingerprint")
+ROLE, STUDY, PRESET, MEMBER, STATUS, FINGERPRINT, SEED = (
+    f"{tracking.TAG}{k}" for k in ("role", "study", "preset", "member", "status", "fingerprint", "seed")
 )
 MEMBERS, LEVELS, STAGES = (f"{tracking.TAG}{k}" for k in ("members", "levels", "stages"))
 PRESET_DESCRIPTION = f"{tracking.TAG}preset_description"  # what the table's rows hold at this preset
@@ -49,6 +52,7 @@ class MemberOutcome:
     name: str
     run_id: str
     trained: bool  # False: skipped, finished earlier with the same fingerprint
+    seed: int | None = None
 
 
 def experiment_name(study: str) -> str:
@@ -82,9 +86,12 @@ def _create_parent(client, experiment_id: str, study: Study, preset: str):
     return parent
 
 
-def member_runs(client, experiment_id: str, parent_id: str, finished: bool = False) -> dict[str, object]:
-    """Member name -> its newest run under ``parent_id`` that is not superseded (``finished``: of those,
-    the newest that finished, trained, evaluated and logged: the one a report shows)."""
+def member_runs(
+    client, experiment_id: str, parent_id: str, finished: bool = False
+) -> dict[tuple[str, str | None], object]:
+    """(member name, seed) -> its newest run under ``parent_id`` that is not superseded (``finished``: of
+    those, the newest that finished, trained, evaluated and logged: the one a report shows). The seed is
+    the run's ``cage.seed`` tag: None where Lightning drew it, and on runs made before studies had seeds."""
     runs = client.search_runs(
         [experiment_id],
         filter_string=f"tags.`mlflow.parentRunId` = '{parent_id}'",
@@ -96,9 +103,25 @@ def member_runs(client, experiment_id: str, parent_id: str, finished: bool = Fal
         tags = run.data.tags
         if finished and tags.get(STATUS) != DONE:
             continue
-        if tags.get(STATUS) != SUPERSEDED and tags.get(MEMBER) not in newest:
-            newest[tags.get(MEMBER)] = run
+        key = (tags.get(MEMBER), tags.get(SEED))
+        if tags.get(STATUS) != SUPERSEDED and key not in newest:
+            newest[key] = run
     return newest
+
+
+def _replicate(runs: dict[tuple[str, str | None], object], member: Member, seed: int | None):
+    """The run of ``member`` trained with ``seed`` among ``runs`` (`member_runs`), or None. A run without
+    a seed tag trained with its configs' seed (``member.seed``)."""
+    found = runs.get((member.experiment.name, None if seed is None else str(seed)))
+    if found is None and _untagged_means(member, seed):
+        found = runs.get((member.experiment.name, None))
+    return found
+
+
+def _untagged_means(member: Member, seed: int | None) -> bool:
+    """Whether a run of ``member`` without a seed tag is its run at ``seed``: it trained with its configs'
+    seed (made before studies had seeds), or with one Lightning drew."""
+    return seed is None or seed == member.seed
 
 
 def run_study(
@@ -110,6 +133,7 @@ def run_study(
     data_root: str | Path = "data",
     tracking_uri: str | None = None,
     members: list[str] | None = None,
+    seeds: list[int] | None = None,
 ) -> list[MemberOutcome]:
     """Train and evaluate every member of study ``name`` at ``preset``, then attach its report.
 
@@ -123,12 +147,20 @@ def run_study(
         tracking_uri: MLflow store (default: ``MLFLOW_TRACKING_URI``, else ``sqlite:///mlflow.db``).
         members: only these of the study's members (default: all), to train members side by side in
             several processes against one tracking server; run each member in one process at a time.
+        seeds: train each member once per seed (``seed_everything``), replicates that the report averages
+            (mean and standard deviation); default: once, with its configs' seed. Seeds added to a
+            finished study train only the new ones.
     """
     from mlflow import MlflowClient
 
     reg = load_registry(registry)
     study, chosen = reg.study(name), reg.preset(preset)
     selected = [reg.member(e, chosen, study.levels) for e in _selected(study, members)]
+    if seeds is not None and (
+        not seeds or len(set(seeds)) != len(seeds) or not all(type(s) is int for s in seeds)
+    ):
+        raise StudyError(f"study {name!r}: seeds must be distinct integers, got {seeds}")
+    jobs = [(m, seed) for m in selected for seed in (seeds if seeds is not None else [m.seed])]
     uri = tracking_uri or tracking.default_tracking_uri()
     tracking.check_tracking_uri(uri)
     client = MlflowClient(tracking_uri=uri)
@@ -139,14 +171,15 @@ def run_study(
 
     parent = find_parent(client, experiment_id, name, preset)
     existing = member_runs(client, experiment_id, parent.info.run_id, finished=True) if parent else {}
-    changed = [
-        f"{m.experiment.name} (fingerprint {existing[m.experiment.name].data.tags.get(FINGERPRINT)}, "
-        f"now {m.fingerprint})"
-        for m in selected
-        if m.experiment.name in existing
-        and existing[m.experiment.name].data.tags.get(STATUS) == DONE
-        and existing[m.experiment.name].data.tags.get(FINGERPRINT) != m.fingerprint
-    ]
+    finished = {(m.experiment.name, seed): _replicate(existing, m, seed) for m, seed in jobs}
+    changed = sorted(
+        {
+            f"{m.experiment.name} (fingerprint {run.data.tags.get(FINGERPRINT)}, now {m.fingerprint})"
+            for m, seed in jobs
+            if (run := finished[(m.experiment.name, seed)]) is not None
+            and run.data.tags.get(FINGERPRINT) != m.fingerprint
+        }
+    )
     if changed and not force:
         raise StudyError(
             f"study {name!r} ({preset}): member(s) changed since they ran: {'; '.join(changed)}. "
@@ -163,25 +196,25 @@ def run_study(
 
     outcomes = []
     try:
-        for member in selected:
-            previous = existing.get(member.experiment.name)
-            if previous is not None and previous.data.tags.get(STATUS) == DONE:
-                if previous.data.tags.get(FINGERPRINT) == member.fingerprint:
-                    print(
-                        f"[{name}] {member.experiment.name}: finished earlier "
-                        f"(run {previous.info.run_id}), skipped"
-                    )
-                    outcomes.append(
-                        MemberOutcome(member.experiment.name, previous.info.run_id, trained=False)
-                    )
-                    continue
-            _end_interrupted_runs(client, experiment_id, parent_id, member.experiment.name)
+        for member, seed in jobs:
+            previous = finished[(member.experiment.name, seed)]
+            what = member.experiment.name + (f" (seed {seed})" if seeds is not None else "")
+            if previous is not None and previous.data.tags.get(FINGERPRINT) == member.fingerprint:
+                print(f"[{name}] {what}: finished earlier (run {previous.info.run_id}), skipped")
+                if seed is not None and SEED not in previous.data.tags:  # made before studies had seeds
+                    client.set_tag(previous.info.run_id, SEED, str(seed))
+                outcomes.append(
+                    MemberOutcome(member.experiment.name, previous.info.run_id, trained=False, seed=seed)
+                )
+                continue
+            _end_interrupted_runs(client, experiment_id, parent_id, member, seed)
             run_id = _run_member(
-                client, uri, experiment_id, parent_id, study, chosen, member, Path(out), Path(data_root)
-            )
+                client, uri, experiment_id, parent_id, study, chosen, member, Path(out), Path(data_root),
+                seed, replicate=seeds is not None,
+            )  # fmt: skip
             if previous is not None:  # only now: until the new run is done, the report keeps the old one
                 client.set_tag(previous.info.run_id, STATUS, SUPERSEDED)
-            outcomes.append(MemberOutcome(member.experiment.name, run_id, trained=True))
+            outcomes.append(MemberOutcome(member.experiment.name, run_id, trained=True, seed=seed))
         from cage.study.report import report_study
 
         report_study(name, preset, out=out, tracking_uri=uri)
@@ -199,7 +232,7 @@ def _end_share(client, experiment_id: str, parent_id: str, study: Study, failed:
     failed or a member's newest run did, else FINISHED (the report lists members never run)."""
     states = [
         run.data.tags.get(STATUS)
-        for member, run in member_runs(client, experiment_id, parent_id).items()
+        for (member, _), run in member_runs(client, experiment_id, parent_id).items()
         if member in study.experiments
     ]
     if any(state in (TRAINING, EVALUATING) for state in states):
@@ -220,42 +253,52 @@ def _selected(study: Study, members: list[str] | None) -> tuple[str, ...]:
     return tuple(e for e in study.experiments if e in members)
 
 
-def _end_interrupted_runs(client, experiment_id: str, parent_id: str, member: str) -> None:
-    """Runs of ``member`` still RUNNING before it trains again were cut off (killed, out of memory): a
-    member trains in one process at a time, so none of them is live. They end KILLED, tagged failed."""
+def _end_interrupted_runs(
+    client, experiment_id: str, parent_id: str, member: Member, seed: int | None
+) -> None:
+    """Runs of ``member`` at ``seed`` still RUNNING before it trains again were cut off (killed, out of
+    memory): a member's seed trains in one process at a time, so none of them is live. They end KILLED,
+    tagged failed."""
     runs = client.search_runs(
         [experiment_id],
         filter_string=f"tags.`mlflow.parentRunId` = '{parent_id}' and attributes.status = 'RUNNING'",
         max_results=10_000,
     )
     for run in runs:
-        if run.data.tags.get(MEMBER) == member:
+        recorded = run.data.tags.get(SEED)
+        if run.data.tags.get(MEMBER) == member.experiment.name and (
+            recorded == (None if seed is None else str(seed))
+            or (recorded is None and _untagged_means(member, seed))
+        ):
             client.set_tag(run.info.run_id, STATUS, FAILED)
             client.set_terminated(run.info.run_id, status="KILLED")
 
 
 def _run_member(
     client, uri: str, experiment_id: str, parent_id: str, study: Study, preset: Preset, member: Member,
-    out: Path, data_root: Path,
+    out: Path, data_root: Path, seed: int | None, replicate: bool,
 ) -> str:  # fmt: skip
+    """Train and evaluate ``member`` with ``seed`` (``replicate``: one of the study's seeds, in a folder and
+    run name of its own); returns the run's id."""
     from cage.callbacks import ExportPolicy
     from cage.evaluation import evaluate
     from cage.training import CageCLI
 
     exp = member.experiment
     shards = ensure_data(exp.task, preset, data_root)
-    run = client.create_run(
-        experiment_id,
-        run_name=exp.name,
-        tags={
-            "mlflow.parentRunId": parent_id, ROLE: "member", STUDY: study.name, PRESET: preset.name,
-            MEMBER: exp.name, f"{tracking.TAG}experiment": exp.name, FINGERPRINT: member.fingerprint,
-            STATUS: TRAINING, f"{tracking.TAG}task": exp.task, f"{tracking.TAG}label": exp.label,
-        },
-    )  # fmt: skip
-    run_id = run.info.run_id
+    tags = {
+        "mlflow.parentRunId": parent_id, ROLE: "member", STUDY: study.name, PRESET: preset.name,
+        MEMBER: exp.name, f"{tracking.TAG}experiment": exp.name, FINGERPRINT: member.fingerprint,
+        STATUS: TRAINING, f"{tracking.TAG}task": exp.task, f"{tracking.TAG}label": exp.label,
+    }  # fmt: skip
+    if seed is not None:
+        tags[SEED] = str(seed)
+    what = exp.name + (f" (seed {seed})" if replicate else "")
+    run_id = client.create_run(experiment_id, run_name=what, tags=tags).info.run_id
     folder = out / study.name / preset.name / safe_file_name(exp.name)
-    print(f"[{study.name}] {exp.name}: training (run {run_id})")
+    if replicate:
+        folder = folder / f"seed-{seed}"
+    print(f"[{study.name}] {what}: training (run {run_id})")
     logger = {
         "class_path": "lightning.pytorch.loggers.MLFlowLogger",
         "init_args": {
@@ -266,7 +309,7 @@ def _run_member(
     args = [
         "fit", *(f"--config={p}" for p in member.configs), f"--data.shards={shards}",
         f"--trainer.default_root_dir={folder / 'runs'}", f"--trainer.logger={json.dumps(logger)}",
-        *member.args, *ONE_DEVICE,
+        *member.args, *([f"--seed_everything={seed}"] if seed is not None else []), *ONE_DEVICE,
     ]  # fmt: skip
     try:
         with warnings.catch_warnings():
@@ -276,10 +319,7 @@ def _run_member(
         if export is None:
             raise StudyError(f"{exp.name}: training ended without an exported policy")
         client.set_tag(run_id, STATUS, EVALUATING)
-        print(
-            f"[{study.name}] {exp.name}: evaluating at {', '.join(study.levels)} "
-            f"({member.trials} trials each)"
-        )
+        print(f"[{study.name}] {what}: evaluating at {', '.join(study.levels)} ({member.trials} trials each)")
         results = evaluate(
             export, exp.task, levels=exp.levels, trials=member.trials, out=folder / "evaluation",
             level_names=list(study.levels), max_steps=member.max_steps, video=member.video,

@@ -196,11 +196,12 @@ def run_study(
 
     outcomes = []
     try:
-        for member, seed in jobs:
+        for number, (member, seed) in enumerate(jobs, 1):
             previous = finished[(member.experiment.name, seed)]
             what = member.experiment.name + (f" (seed {seed})" if seeds is not None else "")
+            progress = f"[{name} {number}/{len(jobs)}] {what}"  # where a study of hours stands
             if previous is not None and previous.data.tags.get(FINGERPRINT) == member.fingerprint:
-                print(f"[{name}] {what}: finished earlier (run {previous.info.run_id}), skipped")
+                print(f"{progress}: finished earlier (run {previous.info.run_id}), skipped")
                 if seed is not None and SEED not in previous.data.tags:  # made before studies had seeds
                     client.set_tag(previous.info.run_id, SEED, str(seed))
                 outcomes.append(
@@ -210,7 +211,7 @@ def run_study(
             _end_interrupted_runs(client, experiment_id, parent_id, member, seed)
             run_id = _run_member(
                 client, uri, experiment_id, parent_id, study, chosen, member, Path(out), Path(data_root),
-                seed, replicate=seeds is not None,
+                seed, replicate=seeds is not None, progress=progress,
             )  # fmt: skip
             if previous is not None:  # only now: until the new run is done, the report keeps the old one
                 client.set_tag(previous.info.run_id, STATUS, SUPERSEDED)
@@ -276,10 +277,10 @@ def _end_interrupted_runs(
 
 def _run_member(
     client, uri: str, experiment_id: str, parent_id: str, study: Study, preset: Preset, member: Member,
-    out: Path, data_root: Path, seed: int | None, replicate: bool,
+    out: Path, data_root: Path, seed: int | None, replicate: bool, progress: str,
 ) -> str:  # fmt: skip
     """Train and evaluate ``member`` with ``seed`` (``replicate``: one of the study's seeds, in a folder and
-    run name of its own); returns the run's id."""
+    run name of its own); returns the run's id. ``progress`` starts each line it prints."""
     from cage.callbacks import ExportPolicy
     from cage.evaluation import evaluate
     from cage.training import CageCLI
@@ -298,7 +299,7 @@ def _run_member(
     folder = out / study.name / preset.name / safe_file_name(exp.name)
     if replicate:
         folder = folder / f"seed-{seed}"
-    print(f"[{study.name}] {what}: training (run {run_id})")
+    print(f"{progress}: training (run {run_id})")
     logger = {
         "class_path": "lightning.pytorch.loggers.MLFlowLogger",
         "init_args": {
@@ -319,7 +320,7 @@ def _run_member(
         if export is None:
             raise StudyError(f"{exp.name}: training ended without an exported policy")
         client.set_tag(run_id, STATUS, EVALUATING)
-        print(f"[{study.name}] {what}: evaluating at {', '.join(study.levels)} ({member.trials} trials each)")
+        print(f"{progress}: evaluating at {', '.join(study.levels)} ({member.trials} trials each)")
         results = evaluate(
             export, exp.task, levels=exp.levels, trials=member.trials, out=folder / "evaluation",
             level_names=list(study.levels), max_steps=member.max_steps, video=member.video,

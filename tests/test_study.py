@@ -295,7 +295,7 @@ def test_study_resumes_and_refuses_a_changed_member_unless_forced(tmp_path: Path
     client = MlflowClient(uri)
     with monkeypatch.context() as patch:
         patch.setattr(
-            "cage.study.runner._run_member", lambda *args: (_ for _ in ()).throw(RuntimeError("oom"))
+            "cage.study.runner._run_member", lambda *a, **k: (_ for _ in ()).throw(RuntimeError("oom"))
         )
         with pytest.raises(RuntimeError, match="oom"):
             run_study("tiny", "smoke", registry=registry, force=True, **common)
@@ -310,7 +310,7 @@ def test_study_resumes_and_refuses_a_changed_member_unless_forced(tmp_path: Path
     assert client.get_run(first.run_id).data.tags["cage.status"] == "superseded"
     assert client.get_run(forced.run_id).data.params["model/init_args/lr"] == "0.001"
     table = (tmp_path / "out" / "tiny" / "smoke" / "report" / "table.csv").read_text().splitlines()
-    assert table[0] == "task,member,label,run_id,level,stage,success_rate"
+    assert table[0] == "task,member,label,run_id,seed,level,stage,success_rate"
     assert len(table) == 1 + 2 * 3  # one member x 2 levels x 3 stages: the superseded run is not in it
     assert all(forced.run_id in row for row in table[1:])
 

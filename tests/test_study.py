@@ -399,7 +399,8 @@ def test_the_study_run_ends_with_the_last_side_by_side_share(tmp_path: Path, mon
 def test_seeds_train_replicates_that_the_report_averages(tmp_path: Path) -> None:
     """``seeds``: one run per seed, tagged and foldered apart; seeds already finished are skipped (a run
     without a seed tag counts as its configs' seed, 42 here); another process's live seed is left alone;
-    the table shows each member's mean and standard deviation, the CSV every run."""
+    the table shows each member's mean and standard deviation, the CSV every run; a changed member is
+    refused at a new seed too, and forced, its old seeds leave the table."""
     from mlflow import MlflowClient
 
     from cage.study.report import TaskTable
@@ -438,6 +439,15 @@ def test_seeds_train_replicates_that_the_report_averages(tmp_path: Path) -> None
     markdown = (report / "table.md").read_text()
     assert "Mean ± standard deviation" in markdown and "| tiny CAGE (seeds 7, 42) |" in markdown
     assert markdown.count(" ± ") == 1 + 2 * 3  # the note, and every cell of the one row
+
+    # Changed is changed whichever seeds are asked for; forced, its other seeds' runs leave the table.
+    registry = tiny_registry(tmp_path, [*SMOKE_ARGS, "--model.init_args.lr=0.001"])
+    with pytest.raises(StudyError, match="changed since they ran: transport/tiny"):
+        run_study("tiny", "smoke", registry=registry, seeds=[9], **common)
+    (nine,) = run_study("tiny", "smoke", registry=registry, seeds=[9], force=True, **common)
+    assert {client.get_run(r.run_id).data.tags["cage.status"] for r in outcomes} == {"superseded"}
+    rows = (report / "table.csv").read_text().splitlines()
+    assert len(rows) == 1 + 2 * 3 and all(f",{nine.run_id},9," in row for row in rows[1:])
 
     table = TaskTable("transport", ["L0"], ["reach"], runs={"m": [("0", "a"), ("1", "b"), ("2", "c")]})
     table.rates["m"] = [{("L0", "reach"): r} for r in (1.0, 0.0, 0.5)]

@@ -6,7 +6,9 @@ and its finished run is marked superseded once the new one has finished (until t
 an interrupted member is trained again (a run of it left RUNNING ends KILLED).
 
 ``seeds`` trains each member once per seed, replicates the report averages; seeds added to a finished
-study train only the new ones (a run made before studies had seeds counts as its configs' seed).
+study train only the new ones (a run made before studies had seeds counts as its configs' seed). A member
+changed since any of its seeds ran is an error at every seed, and once forced runs have finished, its
+runs of the seeds not asked for are superseded too: the rest would not be replicates of the new ones.
 
 ``members`` runs a share of a study, so that its members can train side by side (one per GPU or node,
 `launch/study.sbatch`) against one tracking server: every process files its members under the same
@@ -172,14 +174,21 @@ def run_study(
     parent = find_parent(client, experiment_id, name, preset)
     existing = member_runs(client, experiment_id, parent.info.run_id, finished=True) if parent else {}
     finished = {(m.experiment.name, seed): _replicate(existing, m, seed) for m, seed in jobs}
-    changed = sorted(
-        {
-            f"{m.experiment.name} (fingerprint {run.data.tags.get(FINGERPRINT)}, now {m.fingerprint})"
-            for m, seed in jobs
-            if (run := finished[(m.experiment.name, seed)]) is not None
-            and run.data.tags.get(FINGERPRINT) != m.fingerprint
-        }
-    )
+    # Any of a member's seeds, not only those asked for: a new seed of a changed member would not be a
+    # replicate of the others.
+    stale = {
+        m.experiment.name: [
+            run for (member, _), run in existing.items()
+            if member == m.experiment.name and run.data.tags.get(FINGERPRINT) != m.fingerprint
+        ]
+        for m in selected
+    }  # fmt: skip
+    changed = [
+        f"{m.experiment.name} (fingerprint {stale[m.experiment.name][0].data.tags.get(FINGERPRINT)}, "
+        f"now {m.fingerprint})"
+        for m in selected
+        if stale[m.experiment.name]
+    ]
     if changed and not force:
         raise StudyError(
             f"study {name!r} ({preset}): member(s) changed since they ran: {'; '.join(changed)}. "
@@ -216,6 +225,9 @@ def run_study(
             if previous is not None:  # only now: until the new run is done, the report keeps the old one
                 client.set_tag(previous.info.run_id, STATUS, SUPERSEDED)
             outcomes.append(MemberOutcome(member.experiment.name, run_id, trained=True, seed=seed))
+        for runs in stale.values():  # forced: the seeds not retrained are no replicates of the new runs
+            for run in runs:
+                client.set_tag(run.info.run_id, STATUS, SUPERSEDED)
         from cage.study.report import report_study
 
         report_study(name, preset, out=out, tracking_uri=uri)

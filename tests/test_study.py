@@ -437,7 +437,7 @@ def test_seeds_train_replicates_that_the_report_averages(tmp_path: Path) -> None
     assert len(rows) == 1 + 2 * 2 * 3  # two runs x two levels x three stages
     assert {row.split(",")[4] for row in rows[1:]} == {"42", "7"}  # the untagged run got its seed's tag
     markdown = (report / "table.md").read_text()
-    assert "Mean ± standard deviation" in markdown and "| tiny CAGE (seeds 7, 42) |" in markdown
+    assert "Mean ± standard deviation" in markdown and "| tiny CAGE, seeds 7, 42 |" in markdown
     assert markdown.count(" ± ") == 1 + 2 * 3  # the note, and every cell of the one row
 
     # Changed is changed whichever seeds are asked for; forced, its other seeds' runs leave the table.

@@ -227,4 +227,4 @@ def _row_label(label: str, runs: list[tuple[str | None, str]]) -> str:
     """A member's label, with its seeds where it has several runs."""
     if len(runs) < 2:
         return label
-    return f"{label} (seeds {', '.join(seed or 'unrecorded' for seed, _ in runs)})"
+    return f"{label}, seeds {', '.join(seed or 'unrecorded' for seed, _ in runs)}"

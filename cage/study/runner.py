@@ -278,11 +278,8 @@ def _end_interrupted_runs(
         max_results=10_000,
     )
     for run in runs:
-        recorded = run.data.tags.get(SEED)
-        if run.data.tags.get(MEMBER) == member.experiment.name and (
-            recorded == (None if seed is None else str(seed))
-            or (recorded is None and _untagged_means(member, seed))
-        ):
+        tags = run.data.tags
+        if _replicate({(tags.get(MEMBER), tags.get(SEED)): run}, member, seed) is not None:
             client.set_tag(run.info.run_id, STATUS, FAILED)
             client.set_terminated(run.info.run_id, status="KILLED")
 

@@ -37,6 +37,10 @@ cpu:
   experiment_configs:
     transport/cage-no-dinov2: [experiments/presets/cpu_no_dinov2.yaml]
     transport/cage-obs-horizon-8: [experiments/ablations/obs_horizon_8.yaml]
+    # Dumping's demonstrations are 2.3 times as long as Transport's: Transport's step count, in epochs.
+    dumping/cage: [experiments/presets/cpu_dumping.yaml]
+    dumping/dp: [experiments/presets/cpu_dumping.yaml]
+    dumping/rise-lite: [experiments/presets/cpu_dumping_rise_lite.yaml]
   data: {episodes: 100, image_size: 128}
   # A prediction every control step, as make demo evaluates: the simulator waits for the policy.
   evaluation: {inference_interval: 1}

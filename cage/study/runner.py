@@ -112,18 +112,17 @@ def member_runs(
 
 
 def _replicate(runs: dict[tuple[str, str | None], object], member: Member, seed: int | None):
-    """The run of ``member`` trained with ``seed`` among ``runs`` (`member_runs`), or None. A run without
-    a seed tag trained with its configs' seed (``member.seed``)."""
-    found = runs.get((member.experiment.name, None if seed is None else str(seed)))
-    if found is None and _untagged_means(member, seed):
-        found = runs.get((member.experiment.name, None))
-    return found
+    """The run of ``member`` trained with ``seed`` among ``runs`` (`member_runs`), or None."""
+    return next((runs[key] for key in _run_keys(member, seed) if key in runs), None)
 
 
-def _untagged_means(member: Member, seed: int | None) -> bool:
-    """Whether a run of ``member`` without a seed tag is its run at ``seed``: it trained with its configs'
-    seed (made before studies had seeds), or with one Lightning drew."""
-    return seed is None or seed == member.seed
+def _run_keys(member: Member, seed: int | None) -> list[tuple[str, str | None]]:
+    """The (member, seed tag) keys of ``member``'s run at ``seed``, the preferred first. A run without a
+    seed tag is its run at its configs' seed (made before studies had seeds), or at a seed Lightning drew."""
+    name = member.experiment.name
+    if seed is None:
+        return [(name, None)]
+    return [(name, str(seed))] + ([(name, None)] if seed == member.seed else [])
 
 
 def run_study(
@@ -278,8 +277,7 @@ def _end_interrupted_runs(
         max_results=10_000,
     )
     for run in runs:
-        tags = run.data.tags
-        if _replicate({(tags.get(MEMBER), tags.get(SEED)): run}, member, seed) is not None:
+        if (run.data.tags.get(MEMBER), run.data.tags.get(SEED)) in _run_keys(member, seed):
             client.set_tag(run.info.run_id, STATUS, FAILED)
             client.set_terminated(run.info.run_id, status="KILLED")
 

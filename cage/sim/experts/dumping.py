@@ -8,11 +8,19 @@ import numpy as np
 
 from cage.sim.experts.base import ScriptedExpert, Waypoint
 from cage.sim.geometry import axis_angle
-from cage.sim.scene import CUP_HEIGHT, MAX_WIDTH
+from cage.sim.scene import CUP_HEIGHT, HOME_ROTATION, MAX_WIDTH
 
 # Side grasp: the tool approaches along base +x, tool x points up, the fingers close along base y.
 SIDE_ROTATION = np.array([[0.0, 0.0, 1.0], [0.0, -1.0, 0.0], [1.0, 0.0, 0.0]])  # columns: tool x, y, z
 BASE_Z = np.array([0.0, 0.0, 1.0])
+# Home (tool z down) and the side grasp are half a turn apart, about the axis (1, 0, -1) / sqrt(2). The
+# shorter arc between them flips with the sign of an approach heading of a few degrees that no camera
+# shows, and the two arcs swing the fingers 90 degrees apart halfway: the first turn was a coin flip (111
+# to 89 over seeds 0-199) that a policy cannot tell before it happens. The turn passes this rotation, a
+# quarter turn along the arc that swings the fingers to the bowl's side (+y), the shorter one for the
+# headings that clear the bowl. From it, the side grasp at headings of -45 to 45 degrees is 125 to 65
+# degrees away: one arc each.
+TURN_ROTATION = axis_angle(np.array([1.0, 0.0, -1.0]) / np.sqrt(2.0), np.pi / 2) @ HOME_ROTATION
 CORRIDOR_LENGTH = 0.30  # m behind the cup's centre that the gripper's body sweeps on the approach
 CORRIDOR_HALF_WIDTH = 0.085  # m: half the palm's length along the fingers, plus a margin
 TILT_DEGREES = (125.0, 140.0)  # how far the cup is turned to pour (upright: 0)
@@ -22,9 +30,9 @@ class DumpingExpert(ScriptedExpert):
     """Approach the cup from the robot's side, grasp it, tilt it over the bowl, set it upright on the pad.
 
     The approach comes in along base +x, turned about the vertical just enough that the gripper's body
-    stays clear of the bowl. Variations per episode: speed, that heading, approach distance and height,
-    grasp height, depth and roll, carry height, the tilt angle and how long the cup is held tilted, the
-    spot on the pad.
+    stays clear of the bowl; on the way the gripper turns from top-down to the side through one fixed
+    rotation. Variations per episode: speed, that heading, approach distance and height, grasp height,
+    depth and roll, carry height, the tilt angle and how long the cup is held tilted, the spot on the pad.
     """
 
     def plan(self) -> Iterator[Waypoint]:
@@ -38,6 +46,8 @@ class DumpingExpert(ScriptedExpert):
         forward = side[:, 2]  # the approach direction (tool z)
 
         approach = cup - rng.uniform(0.12, 0.15) * forward + np.array([0.0, 0.0, grasp_height + 0.06])
+        tcp, _ = env.tcp_pose()
+        yield Waypoint((tcp + approach) / 2, TURN_ROTATION, open_width)
         yield Waypoint(approach, side, open_width)
         cup, _ = env.object_pose("cup")
         yield Waypoint(cup - 0.12 * forward + np.array([0.0, 0.0, grasp_height]), side, open_width)

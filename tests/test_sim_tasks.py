@@ -9,7 +9,7 @@ from cage.sim import TabletopEnv
 from cage.sim.experts import dumping as dumping_expert
 from cage.sim.experts import make_expert, run_expert, seeded_rollout
 from cage.sim.experts import transport as transport_expert
-from cage.sim.geometry import rot6d_to_matrix
+from cage.sim.geometry import rot6d_to_matrix, rotation_angle
 from cage.sim.scene import MAX_WIDTH
 from cage.sim.tasks import sample_init
 from cage.sim.tasks.base import overlaps
@@ -73,6 +73,22 @@ def test_dumping_expert_succeeds_and_reports_the_balls(dumping: TabletopEnv) -> 
     cup_axes = np.stack([rot6d_to_matrix(action[3:9])[:, 0] for action in rollout.actions])
     assert np.degrees(np.arccos(cup_axes[:, 2].min())) > 110
     assert cup_axes[0, 2] < 0.5 < cup_axes[-1, 2], "starts top-down, ends with the cup upright"
+
+
+def test_the_dumping_experts_turn_to_the_side_is_one_motion_whatever_the_headings_sign(
+    dumping: TabletopEnv,
+) -> None:
+    # Home and the side grasp are half a turn apart: without a fixed rotation on the way, the shorter arc
+    # flips with the heading's sign and the gripper swings its fingers to the left or to the right.
+    headings = []
+    for seed in (0, 2):
+        rollout = seeded_rollout(dumping, seed)
+        closed = int(np.flatnonzero(rollout.actions[:, 9] == 0.0)[0])
+        rotations = [rot6d_to_matrix(action[3:9]) for action in rollout.actions[: closed + 1]]
+        headings.append(np.arctan2(rotations[-1][1, 2], rotations[-1][0, 2]))
+        closest = min(rotation_angle(rotation, dumping_expert.TURN_ROTATION) for rotation in rotations)
+        assert closest < 1e-3, f"seed {seed}: the turn misses TURN_ROTATION by {np.degrees(closest):.1f} deg"
+    assert headings[0] * headings[1] < 0, f"headings of one sign: {np.degrees(headings)}"
 
 
 def test_a_gripper_that_never_closes_reaches_but_does_not_grasp(transport: TabletopEnv) -> None:

@@ -8,15 +8,16 @@ import io
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 from PIL import Image
 
 from cage.evaluation import media
-from cage.evaluation.artifacts import results_csv
+from cage.evaluation.artifacts import read_trajectories, results_csv, trajectories_npz
 from cage.evaluation.closed_loop import run_evaluation, select_levels
 from cage.evaluation.plots import plot_results
 from cage.evaluation.positions import positions_document, to_json
-from cage.evaluation.records import TrialRecord
+from cage.evaluation.records import Trajectory, TrialRecord
 from cage.evaluation.report import build_results
 from cage.evaluation.rollout import RolloutConfig
 from cage.policies import DiffusionPolicy
@@ -83,6 +84,46 @@ def test_a_short_evaluation_writes_every_artifact(
             # Steps 0, 2, 4, 6 and the final observation; both 32-px cameras side by side.
             assert image.n_frames == 5 and image.width == 64
     assert not list(tmp_path.glob(".*.tmp"))
+
+    # Every step of every trial: the pose observed before each command and after the last, the commands
+    # exactly as the environment received them.
+    assert results["artifacts"]["trajectories"] == "trajectories.npz"
+    assert all("trajectory" not in r for level in LEVELS for r in results["levels"][level]["records"])
+    trajectories = read_trajectories(tmp_path)
+    assert list(trajectories) == list(LEVELS)
+    runs = iter(envs)
+    for level in LEVELS:
+        assert len(trajectories[level]) == 2
+        for trajectory in trajectories[level]:
+            env = next(runs)
+            assert trajectory.poses.shape == (9, 10) and trajectory.commands.shape == (8, 10)
+            np.testing.assert_array_equal(trajectory.commands, np.stack(env.commands))
+            np.testing.assert_allclose(trajectory.poses[0, :3], [0.4, 0.0, 0.22])  # FakeEnv's start
+            np.testing.assert_array_equal(trajectory.poses[-1], env.pose.astype(np.float32))
+            # FakeEnv takes the commanded rotation and width at once: each pose carries its command's.
+            np.testing.assert_array_equal(trajectory.poses[1:, 3:], trajectory.commands[:, 3:])
+
+
+def test_trajectories_of_unequal_length_round_trip_padded_with_nan(tmp_path: Path) -> None:
+    rng = np.random.default_rng(0)
+
+    def trajectory(steps: int) -> Trajectory:
+        return Trajectory(
+            rng.random((steps + 1, 10), dtype=np.float32), rng.random((steps, 10), dtype=np.float32)
+        )
+
+    written = {"L0": [trajectory(3), trajectory(5)], "L1_bg": [trajectory(0)]}
+    (tmp_path / "trajectories.npz").write_bytes(trajectories_npz(written))
+    with np.load(tmp_path / "trajectories.npz") as data:
+        assert data["L0/poses"].shape == (2, 6, 10) and data["L0/steps"].tolist() == [3, 5]
+        assert np.isnan(data["L0/poses"][0, 4:]).all() and np.isnan(data["L0/commands"][0, 3:]).all()
+        assert data["L1_bg/commands"].shape == (1, 0, 10)
+    read = read_trajectories(tmp_path / "trajectories.npz")
+    assert list(read) == list(written)
+    for level, trials in written.items():
+        for expected, actual in zip(trials, read[level], strict=True):
+            np.testing.assert_array_equal(actual.poses, expected.poses)
+            np.testing.assert_array_equal(actual.commands, expected.commands)
 
 
 def test_trials_run_one_by_one_with_batch_size_one(tmp_path: Path) -> None:

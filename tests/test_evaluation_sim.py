@@ -5,13 +5,15 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
 from cage.cli import main
-from cage.evaluation import evaluate, evaluate_policy, generate_positions
+from cage.evaluation import evaluate, evaluate_policy, generate_positions, read_trajectories
 from cage.evaluation.positions import load_positions, recorded_positions_document, to_json
 from cage.sim import load_levels, task_spec
+from cage.sim.scene import HOME_POSITION
 from tests.test_policy_cage import tiny_cage
 
 
@@ -35,8 +37,13 @@ def test_evaluate_in_the_simulator_writes_every_artifact(policy_folder: Path, tm
         assert len(records) == 2 and all(r["steps"] <= 6 for r in records)
         assert set(records[0]["stages"]) == set(results["stages"])
         assert (tmp_path / results["artifacts"]["videos"][level]).stat().st_size > 0
-    for name in ("results.csv", "results.png", "positions.json", "positions.png"):
+    for name in ("results.csv", "results.png", "positions.json", "positions.png", "trajectories.npz"):
         assert (tmp_path / name).stat().st_size > 0, name
+    trajectories = read_trajectories(tmp_path)
+    for level in levels:  # from the simulator's home pose, one command per step
+        for record, trajectory in zip(results["levels"][level]["records"], trajectories[level], strict=True):
+            assert trajectory.commands.shape == (record["steps"], 10)
+            np.testing.assert_allclose(trajectory.poses[0, :3], HOME_POSITION, atol=1e-3)
 
     # The report is not replaced unless asked for (checked before the policy loads); replaced, the
     # earlier report's videos of levels not run again go with it.

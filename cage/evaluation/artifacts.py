@@ -9,13 +9,16 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from cage.evaluation import plots
 from cage.evaluation.media import compose, encode_video
 from cage.evaluation.positions import to_json
-from cage.evaluation.records import TrialRecord, VideoFrame
+from cage.evaluation.records import Trajectory, TrialRecord, VideoFrame
 from cage.utils import safe_file_name, write_atomic
 
 CONTROL_HZ = 10  # the simulator's control rate (one env.step = 0.1 s)
+TRAJECTORIES = "trajectories.npz"
 
 
 def write_report(
@@ -23,8 +26,13 @@ def write_report(
     results: dict[str, Any],
     positions: Mapping[str, Any] | None,
     videos: Mapping[str, tuple[bytes, str]],
+    trajectories: Mapping[str, Sequence[Trajectory]] | None = None,
 ) -> None:
-    """Write every artifact atomically, ``results.json`` last (its presence means a complete report)."""
+    """Write every artifact atomically, ``results.json`` last (its presence means a complete report).
+
+    ``trajectories`` (level -> one per trial, in trial order) become ``trajectories.npz``
+    (`trajectories_npz`); without them a replaced report's file is removed.
+    """
     out.mkdir(parents=True, exist_ok=True)
     written = {f"videos/{safe_file_name(level)}{suffix}" for level, (_, suffix) in videos.items()}
     for stale in sorted((out / "videos").glob("*")) if (out / "videos").is_dir() else []:
@@ -41,9 +49,52 @@ def write_report(
     else:  # an operator-scored evaluation without a positions file
         for key in ("positions", "positions_plot"):
             results["artifacts"].pop(key)
+    if trajectories:
+        write_atomic(out / TRAJECTORIES, trajectories_npz(trajectories))
+        results["artifacts"]["trajectories"] = TRAJECTORIES
+    else:
+        (out / TRAJECTORIES).unlink(missing_ok=True)
     write_atomic(out / "results.csv", results_csv(results).encode())
     write_atomic(out / "results.png", plots.plot_results(results))
     write_atomic(out / "results.json", (json.dumps(results, indent=2) + "\n").encode())
+
+
+def trajectories_npz(trajectories: Mapping[str, Sequence[Trajectory]]) -> bytes:
+    """Per level, every trial's poses and commands, NaN past a trial's last step, as a ``.npz``.
+
+    Keys per level: ``<level>/poses`` float32 (trials, S + 1, 10), ``<level>/commands`` float32
+    (trials, S, 10) and ``<level>/steps`` int64 (trials,), S the level's longest trial in steps; row i
+    is trial i of ``results.json``'s records. `read_trajectories` reads it back.
+    """
+    arrays: dict[str, np.ndarray] = {}
+    for level, trials in trajectories.items():
+        steps = np.array([len(t.commands) for t in trials], dtype=np.int64)
+        longest, dim = int(steps.max(initial=0)), trials[0].poses.shape[-1]
+        poses = np.full((len(trials), longest + 1, dim), np.nan, np.float32)
+        commands = np.full((len(trials), longest, dim), np.nan, np.float32)
+        for i, trajectory in enumerate(trials):
+            poses[i, : steps[i] + 1], commands[i, : steps[i]] = trajectory.poses, trajectory.commands
+        arrays |= {f"{level}/poses": poses, f"{level}/commands": commands, f"{level}/steps": steps}
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, **arrays)
+    return buffer.getvalue()
+
+
+def read_trajectories(path: str | Path) -> dict[str, list[Trajectory]]:
+    """A report's ``trajectories.npz`` (or its folder) -> level -> one `Trajectory` per trial."""
+    path = Path(path)
+    path = path / TRAJECTORIES if path.is_dir() else path
+    with np.load(path, allow_pickle=False) as data:
+        levels = dict.fromkeys(key.rpartition("/")[0] for key in data.files)
+        return {
+            level: [
+                Trajectory(poses[: n + 1], commands[:n])
+                for poses, commands, n in zip(
+                    data[f"{level}/poses"], data[f"{level}/commands"], data[f"{level}/steps"], strict=True
+                )
+            ]
+            for level in levels
+        }
 
 
 def results_csv(results: Mapping[str, Any]) -> str:

@@ -311,7 +311,8 @@ def run_evaluation(
         levels=levels, settings={"batch_size": batch_size, **(settings or {})},
         policy_info=policy_info, postprocess=postprocess,
     )  # fmt: skip
-    write_report(out, results, positions, videos)
+    trajectories = {name: [r.trajectory for r in level_records] for name, level_records in records.items()}
+    write_report(out, results, positions, videos, trajectories)
     return results
 
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -28,6 +28,20 @@ class VideoFrame:
         return cls(step, {c: np.array(image, dtype=np.uint8) for c, image in obs[K.IMAGES].items()})
 
 
+@dataclass(frozen=True)
+class Trajectory:
+    """What the robot did in one episode, step by step (``trajectories.npz`` of a report).
+
+    Attributes:
+        poses: float32 (steps + 1, 10): the observation's TCP pose and width (xyz, rot6d, width) before
+            every command and after the last one.
+        commands: float32 (steps, 10): the commands sent with ``env.step``, post-processed.
+    """
+
+    poses: np.ndarray
+    commands: np.ndarray
+
+
 @dataclass
 class TrialRecord:
     """What one episode did; `asdict` of it is one entry of ``results.json``.
@@ -45,6 +59,7 @@ class TrialRecord:
         inference_s: this trial's share of the seconds in ``predict_action`` (a batched call is
             split evenly over the trials in it).
         env_s: seconds spent in ``env.reset`` and ``env.step`` (physics and rendering).
+        trajectory: the poses and commands of the episode (not part of ``results.json``).
     """
 
     trial: int
@@ -58,9 +73,11 @@ class TrialRecord:
     predictions: int = 0
     inference_s: float = 0.0
     env_s: float = 0.0
+    trajectory: Trajectory | None = field(default=None, repr=False, compare=False)
 
     def to_json(self) -> dict[str, Any]:
-        return jsonable(asdict(self))
+        """The ``results.json`` entry: every field but the trajectory."""
+        return jsonable({f.name: getattr(self, f.name) for f in fields(self) if f.name != "trajectory"})
 
 
 def jsonable(value: Any) -> Any:

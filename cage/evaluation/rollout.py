@@ -27,10 +27,10 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
-from cage.constants import ENSEMBLE_HORIZON, ENSEMBLE_K, INFERENCE_INTERVAL
+from cage.constants import ENSEMBLE_HORIZON, ENSEMBLE_K, INFERENCE_INTERVAL, PROPRIO
 from cage.evaluation.control import ObservationHistory, Policy, PostProcess, stack
 from cage.evaluation.ensemble import TemporalEnsemble, check_schedule
-from cage.evaluation.records import TrialRecord, VideoFrame
+from cage.evaluation.records import Trajectory, TrialRecord, VideoFrame
 
 
 class Env(Protocol):
@@ -209,6 +209,8 @@ class _Episode:
         needs_calibration = depth_cameras or getattr(spec, "action_frame", None) is not None
         self.history.reset(self.obs, env.camera_params() if needs_calibration else None)
         record.first_reached = dict.fromkeys(env.stages())
+        self.poses = [np.array(self.obs[PROPRIO], dtype=np.float32)]
+        self.commands: list[np.ndarray] = []
         self.done = False
 
     def observe(self, step: int) -> None:
@@ -234,6 +236,8 @@ class _Episode:
         tic = time.perf_counter()
         self.obs = self.env.step(command)
         self.record.env_s += time.perf_counter() - tic
+        self.commands.append(command)
+        self.poses.append(np.array(self.obs[PROPRIO], dtype=np.float32))
         self.record.steps = step + 1
         for stage, reached in self.env.stages().items():
             if reached and self.record.first_reached.get(stage) is None:
@@ -246,6 +250,8 @@ class _Episode:
         self.record.stages = dict(self.env.stages())
         self.record.task_info = dict(self.env.task_info())
         self.record.success = bool(self.env.success)
+        commands = np.stack(self.commands) if self.commands else np.zeros((0, len(self.poses[0])), np.float32)
+        self.record.trajectory = Trajectory(np.stack(self.poses), commands.astype(np.float32))
         return self.record
 
 

@@ -44,7 +44,7 @@ class Trajectory:
 
 @dataclass
 class TrialRecord:
-    """What one episode did; `asdict` of it is one entry of ``results.json``.
+    """What one episode did; `to_json` of it is one entry of ``results.json``.
 
     Attributes:
         trial: index of the trial (and of its evaluation position).

@@ -250,8 +250,8 @@ class _Episode:
         self.record.stages = dict(self.env.stages())
         self.record.task_info = dict(self.env.task_info())
         self.record.success = bool(self.env.success)
-        commands = np.stack(self.commands) if self.commands else np.zeros((0, len(self.poses[0])), np.float32)
-        self.record.trajectory = Trajectory(np.stack(self.poses), commands.astype(np.float32))
+        commands = np.stack(self.commands) if self.commands else np.zeros((0, self.poses[0].size), np.float32)
+        self.record.trajectory = Trajectory(np.stack(self.poses), commands)
         return self.record
 
 

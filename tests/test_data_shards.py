@@ -152,6 +152,23 @@ def test_writer_rejects_a_frame_rate_that_is_not_positive(episodes, tmp_path):
     assert not (tmp_path / "set").exists()
 
 
+def test_the_manifest_records_where_the_episodes_came_from(episodes, shard_dir, tmp_path):
+    source = {"generator": "cage.sim", "task": "transport", "expert_revision": 2}
+    write_shards(episodes[:1], tmp_path / "set", progress=False, source=source)
+    assert resolve_shards(tmp_path / "set").manifest["source"] == source
+    assert "source" not in resolve_shards(shard_dir).manifest  # none given, none recorded
+    with pytest.raises(ValueError, match="source must map names to JSON values"):
+        write_shards(episodes[:1], tmp_path / "bad", progress=False, source={"when": object()})
+    assert not (tmp_path / "bad").exists()
+
+
+def test_a_manifest_whose_source_is_not_an_object_is_refused(copy_of_set):
+    manifest = json.loads((copy_of_set / "manifest.json").read_text())
+    (copy_of_set / "manifest.json").write_text(json.dumps({**manifest, "source": "sim"}))
+    with pytest.raises(ShardError, match="manifest.json: field 'source' must be an object"):
+        resolve_shards(copy_of_set)
+
+
 def test_writer_leaves_nothing_half_written(episodes, tmp_path):
     def failing():
         yield from episodes[:2]

@@ -18,6 +18,7 @@ from cage.data.spec import DataSpec
 from cage.data.windows import chunk_reach
 from cage.evaluation.positions import demo_positions, load_positions
 from cage.sim.experts import transport as transport_expert
+from cage.sim.experts.transport import TransportExpert
 
 SIZE = 32
 
@@ -79,6 +80,10 @@ def test_parallel_workers_write_the_same_episodes(sim_shards: Path, tmp_path: Pa
     manifest = generate(
         "transport", episodes=2, out=str(tmp_path / "parallel"), workers=2, image_size=SIZE, seed=5
     )
+    assert resolve_shards(Path(manifest).parent).manifest["source"] == {
+        "generator": "cage.sim", "task": "transport", "expert": "TransportExpert",
+        "expert_revision": TransportExpert.revision, "image_size": SIZE, "first_seed": 5,
+    }  # fmt: skip
     serial = [e for _, e in iter_episodes(resolve_shards(sim_shards))]
     parallel = [e for _, e in iter_episodes(resolve_shards(Path(manifest).parent))]
     for a, b in zip(serial, parallel, strict=True):

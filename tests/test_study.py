@@ -522,12 +522,14 @@ def test_side_by_side_members_generate_a_tasks_demonstrations_once(tmp_path: Pat
     import shutil
     import threading
 
+    from cage.data.sources.sim import generated_source
     from cage.data.sources.synthetic import write_synthetic
     from cage.study.registry import Preset
     from cage.study.runner import ensure_data
 
     source = tmp_path / "made"
     write_synthetic(str(source), episodes=2, frames=6, image_size=32)
+    with_source(source / "manifest.json", generated_source("transport", 32))
     generated = []
 
     def slow_generate(task, episodes, out, workers, image_size):
@@ -552,6 +554,48 @@ def test_side_by_side_members_generate_a_tasks_demonstrations_once(tmp_path: Pat
         thread.join(timeout=60)
     assert not errors and len(generated) == 1
     assert folders == [tmp_path / "data" / "tiny" / "transport"] * 2
+
+
+def with_source(manifest: Path, source: dict | None) -> None:
+    """Give a written manifest another ``source`` (None: none, as sets written before cage recorded one)."""
+    content = {k: v for k, v in json.loads(manifest.read_text()).items() if k != "source"}
+    manifest.write_text(json.dumps(content if source is None else {**content, "source": source}))
+
+
+def test_a_study_does_not_train_on_demonstrations_an_older_expert_wrote(tmp_path: Path, monkeypatch) -> None:
+    """A task's data folder is reused only when its manifest names this cage's expert and revision."""
+    from cage.data.sources.sim import generated_source
+    from cage.data.sources.synthetic import write_synthetic
+    from cage.sim.experts.transport import TransportExpert
+    from cage.study.registry import Preset
+    from cage.study.runner import ensure_data
+
+    def no_generation(*args, **kwargs):
+        raise AssertionError("an existing set is never regenerated or overwritten")
+
+    monkeypatch.setattr("cage.data.sources.sim.generate", no_generation)
+    preset = Preset("tiny", "", {}, episodes=2, image_size=32)
+    folder = tmp_path / "data" / "tiny" / "transport"
+    write_synthetic(str(folder), episodes=2, frames=6, image_size=32)
+    current = generated_source("transport", 32)
+    with_source(folder / "manifest.json", current)
+    assert ensure_data("transport", preset, tmp_path / "data") == folder
+
+    revision = TransportExpert.revision
+    for source, message in [
+        (None, "no field 'source' .*written before cage recorded"),
+        ({**current, "expert_revision": revision - 1}, f"field 'source.expert_revision' is {revision - 1}"),
+        ({**current, "task": "dumping"}, "field 'source.task' is 'dumping'"),
+    ]:
+        with_source(folder / "manifest.json", source)
+        written = {p.name: p.read_bytes() for p in folder.iterdir()}
+        with pytest.raises(
+            StudyError, match=rf"manifest.json: {message}.* TransportExpert revision {revision}; remove"
+        ):
+            ensure_data("transport", preset, tmp_path / "data")
+        assert {p.name: p.read_bytes() for p in folder.iterdir()} == written, (
+            "nothing already written is lost"
+        )
 
 
 # A real MLflow server ------------------------------------------------------------------------------

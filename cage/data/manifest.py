@@ -98,6 +98,8 @@ def load_manifest(path: str | os.PathLike) -> dict[str, Any]:
                 raise missing(f"stats.{name}.{field}")
             if len(manifest["stats"][name][field]) != 10:
                 raise ShardError(f"{path}: field 'stats.{name}.{field}' must have 10 values")
+    if not isinstance(manifest.get("source", {}), dict):
+        raise ShardError(f"{path}: field 'source' must be an object, got {manifest['source']!r}")
     counts = (len(manifest["episodes"]), sum(e["num_frames"] for e in manifest["episodes"]))
     if counts != (manifest["num_episodes"], manifest["num_frames"]):
         raise ShardError(

@@ -28,7 +28,7 @@ import shutil
 import tarfile
 import tempfile
 import time
-from collections.abc import Collection, Iterable, Iterator
+from collections.abc import Collection, Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -83,6 +83,7 @@ def write_shards(
     jpeg_quality: int = 95,
     progress: bool = True,
     overwrite: bool = False,
+    source: Mapping[str, Any] | None = None,
 ) -> Path:
     """Write episodes as a WebDataset shard set with its manifest.
 
@@ -91,7 +92,8 @@ def write_shards(
     ``depth_scale``, ``cameras`` (camera -> height, width, depth, depth_size, intrinsics, extrinsics, and
     ``camera_to_base``: the 4x4 extrinsics when every episode has the same, else null),
     ``num_episodes``, ``num_frames``, ``shards`` (file, num_episodes, num_frames), ``episodes`` (index,
-    key, shard, num_frames) and ``stats`` (action / proprio -> min, max, mean, std per dimension).
+    key, shard, num_frames), ``stats`` (action / proprio -> min, max, mean, std per dimension) and, when
+    given, ``source``.
 
     Args:
         episodes: the episodes, in order (their position becomes the episode index).
@@ -101,6 +103,8 @@ def write_shards(
         jpeg_quality: JPEG quality of the RGB frames.
         progress: show a progress bar.
         overwrite: replace an existing shard set in ``out_dir`` (only once the new one is complete).
+        source: what made the episodes (JSON values), e.g. the simulator's generator with its expert's
+            revision, which a study checks before it reuses the set (`cage.study.runner.ensure_data`).
 
     Returns:
         Path of the written ``manifest.json``.
@@ -109,6 +113,11 @@ def write_shards(
         raise ValueError(f"episodes_per_shard must be >= 1, got {episodes_per_shard=}")
     if not (math.isfinite(fps) and fps > 0):
         raise ValueError(f"fps must be a positive frame rate, got {fps=}")
+    if source is not None:
+        try:
+            source = json.loads(json.dumps(dict(source), allow_nan=False))
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"source must map names to JSON values, got {source!r} ({exc})") from exc
     out = Path(out_dir)
     existing = _existing_set(out)
     if existing and not overwrite:
@@ -119,7 +128,7 @@ def write_shards(
     out.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=".staging-", dir=out))
     try:
-        manifest = _write_staged(episodes, staging, episodes_per_shard, fps, jpeg_quality, progress)
+        manifest = _write_staged(episodes, staging, episodes_per_shard, fps, jpeg_quality, progress, source)
         for old in existing:
             old.unlink()  # the manifest first: a set without one is visibly incomplete, never mixed
         for shard in manifest["shards"]:
@@ -150,7 +159,9 @@ def _existing_set(out: Path) -> list[Path]:
     return sorted(shards)
 
 
-def _write_staged(episodes, staging: Path, per_shard: int, fps: float, quality: int, progress: bool) -> dict:
+def _write_staged(
+    episodes, staging: Path, per_shard: int, fps: float, quality: int, progress: bool, source: dict | None
+) -> dict:
     total = len(episodes) if isinstance(episodes, Collection) else None
     layout: dict | None = None
     entries: list[dict] = []
@@ -217,6 +228,7 @@ def _write_staged(episodes, staging: Path, per_shard: int, fps: float, quality: 
         "shards": list(shards.values()),
         "episodes": entries,
         "stats": {name: s.to_dict() for name, s in stats.items()},
+        **({"source": source} if source is not None else {}),
     }
     (staging / MANIFEST_NAME).write_text(json.dumps(manifest, indent=2))
     return manifest

@@ -65,7 +65,25 @@ def generate(
     from cage.data.shards import write_shards  # here, not at the top: workers import this module, torch-free
 
     stream = demonstrations(task, episodes, workers, image_size, seed)
-    return str(write_shards(stream, Path(out), fps=CONTROL_HZ, progress=False, overwrite=overwrite))
+    source = generated_source(task, image_size, seed)
+    manifest = write_shards(
+        stream, Path(out), fps=CONTROL_HZ, progress=False, overwrite=overwrite, source=source
+    )
+    return str(manifest)
+
+
+def generated_source(task: str, image_size: int, seed: int = 0) -> dict[str, object]:
+    """The ``source`` a generated shard set's manifest records: the task, its expert and the expert's
+    revision, the image size and the first candidate seed."""
+    expert = EXPERTS[task]
+    return {
+        "generator": "cage.sim",
+        "task": task,
+        "expert": expert.__name__,
+        "expert_revision": expert.revision,
+        "image_size": image_size,
+        "first_seed": seed,
+    }
 
 
 def demonstrations(

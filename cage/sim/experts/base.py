@@ -12,6 +12,7 @@ import abc
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -62,7 +63,14 @@ class ScriptedExpert(abc.ABC):
     Args:
         env: the environment (reset before `reset` is called).
         rng: randomness of this episode's variations (speed, approach, grasp offset, ...).
+
+    Attributes:
+        revision: raised with every change to the motions the expert demonstrates. Generated shard sets
+            record it (`cage.data.sources.sim.generate`), and a study does not reuse a set an older
+            expert wrote (`cage.study.runner.ensure_data`).
     """
+
+    revision: ClassVar[int] = 1
 
     def __init__(self, env: TabletopEnv, rng: np.random.Generator) -> None:
         self.env, self.rng = env, rng

@@ -29,7 +29,7 @@ CORRIDOR_HALF_WIDTH = 0.085  # m: half the palm's length along the fingers, plus
 CARRY_HEIGHT = (0.18, 0.20)  # m, TCP above the table
 TILT_DEGREES = (130.0, 136.0)  # how far the cup is turned to pour (upright: 0)
 MOUTH_HEIGHT = (0.115, 0.125)  # m, the tilted cup's mouth above the table
-HOLD_TICKS = (14, 17)  # control ticks the cup is held tilted while the balls run out (the upper bound excluded)
+HOLD_TICKS = (14, 17)  # control ticks the tilted cup is held while the balls run out (17 excluded)
 
 
 class DumpingExpert(ScriptedExpert):
@@ -40,6 +40,9 @@ class DumpingExpert(ScriptedExpert):
     rotation. Variations per episode: speed, that heading, approach distance and height, grasp height,
     depth and roll, carry height, the tilt angle and how long the cup is held tilted, the spot on the pad.
     """
+
+    # 2: the first turn passes TURN_ROTATION (it was a coin flip); 3: the pour's choices vary little.
+    revision = 3
 
     def plan(self) -> Iterator[Waypoint]:
         env, rng = self.env, self.rng

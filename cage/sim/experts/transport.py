@@ -24,6 +24,8 @@ class TransportExpert(ScriptedExpert):
     (offset from the object's centre, yaw error), lift and drop heights and the drop point.
     """
 
+    revision = 2  # 2: the choices no camera shows vary little (DROP_REGION, lift height, carry turn)
+
     def plan(self) -> Iterator[Waypoint]:
         env, rng = self.env, self.rng
         position, rotation = env.object_pose("block")

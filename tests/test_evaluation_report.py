@@ -6,16 +6,19 @@ from __future__ import annotations
 import csv
 import io
 import json
+import math
 from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from PIL import Image
 
+from cage.data.actions import matrix_to_rot6d
 from cage.evaluation import media
 from cage.evaluation.artifacts import read_trajectories, results_csv, trajectories_npz
 from cage.evaluation.closed_loop import run_evaluation, select_levels
-from cage.evaluation.plots import plot_results
+from cage.evaluation.plots import _angle_from_start, plot_results
 from cage.evaluation.positions import positions_document, to_json
 from cage.evaluation.records import Trajectory, TrialRecord
 from cage.evaluation.report import build_results
@@ -75,7 +78,7 @@ def test_a_short_evaluation_writes_every_artifact(
     rows = list(csv.DictReader(io.StringIO((tmp_path / "results.csv").read_text())))
     assert [row["level"] for row in rows] == list(LEVELS)
     assert set(rows[0]) >= {"trials", "reach", "grasp", "drop", "completed", "block_height"}
-    for name in ("results.png", "positions.png"):
+    for name in ("results.png", "positions.png", "trajectories.png"):
         assert (tmp_path / name).read_bytes().startswith(PNG_MAGIC), name
     assert (tmp_path / "positions.json").read_text() == to_json(positions_document(spec, 2, 0))
     for level in LEVELS:
@@ -88,6 +91,7 @@ def test_a_short_evaluation_writes_every_artifact(
     # Every step of every trial: the pose observed before each command and after the last, the commands
     # exactly as the environment received them.
     assert results["artifacts"]["trajectories"] == "trajectories.npz"
+    assert results["artifacts"]["trajectories_plot"] == "trajectories.png"
     assert all("trajectory" not in r for level in LEVELS for r in results["levels"][level]["records"])
     trajectories = read_trajectories(tmp_path)
     assert list(trajectories) == list(LEVELS)
@@ -102,6 +106,20 @@ def test_a_short_evaluation_writes_every_artifact(
             np.testing.assert_array_equal(trajectory.poses[-1], env.pose.astype(np.float32))
             # FakeEnv takes the commanded rotation and width at once: each pose carries its command's.
             np.testing.assert_array_equal(trajectory.poses[1:, 3:], trajectory.commands[:, 3:])
+
+
+def test_the_trajectory_plot_measures_rotation_from_the_start_pose() -> None:
+    def about(axis: int, degrees: float) -> torch.Tensor:
+        c, s = math.cos(math.radians(degrees)), math.sin(math.radians(degrees))
+        i, j = [k for k in range(3) if k != axis]
+        rotation = torch.eye(3, dtype=torch.float64)
+        rotation[i, i], rotation[i, j], rotation[j, i], rotation[j, j] = c, -s, s, c
+        return rotation
+
+    start = about(0, 180.0)  # top-down, as the experts start
+    rotations = torch.stack([start, start @ about(2, 30.0), about(1, 90.0) @ start, start @ about(0, 135.0)])
+    angles = np.degrees(_angle_from_start(matrix_to_rot6d(rotations).numpy()))
+    np.testing.assert_allclose(angles, [0.0, 30.0, 90.0, 135.0], atol=1e-6)
 
 
 def test_trajectories_of_unequal_length_round_trip_padded_with_nan(tmp_path: Path) -> None:

@@ -37,7 +37,14 @@ def test_evaluate_in_the_simulator_writes_every_artifact(policy_folder: Path, tm
         assert len(records) == 2 and all(r["steps"] <= 6 for r in records)
         assert set(records[0]["stages"]) == set(results["stages"])
         assert (tmp_path / results["artifacts"]["videos"][level]).stat().st_size > 0
-    for name in ("results.csv", "results.png", "positions.json", "positions.png", "trajectories.npz"):
+    for name in (
+        "results.csv",
+        "results.png",
+        "positions.json",
+        "positions.png",
+        "trajectories.npz",
+        "trajectories.png",
+    ):
         assert (tmp_path / name).stat().st_size > 0, name
     trajectories = read_trajectories(tmp_path)
     for level in levels:  # from the simulator's home pose, one command per step

@@ -18,7 +18,7 @@ from cage.evaluation.records import Trajectory, TrialRecord, VideoFrame
 from cage.utils import safe_file_name, write_atomic
 
 CONTROL_HZ = 10  # the simulator's control rate (one env.step = 0.1 s)
-TRAJECTORIES = "trajectories.npz"
+TRAJECTORIES, TRAJECTORIES_PLOT = "trajectories.npz", "trajectories.png"
 
 
 def write_report(
@@ -31,7 +31,8 @@ def write_report(
     """Write every artifact atomically, ``results.json`` last (its presence means a complete report).
 
     ``trajectories`` (level -> one per trial, in trial order) become ``trajectories.npz``
-    (`trajectories_npz`); without them a replaced report's file is removed.
+    (`trajectories_npz`) and ``trajectories.png`` (`plots.plot_trajectories`); without them a replaced
+    report's files are removed.
     """
     out.mkdir(parents=True, exist_ok=True)
     written = {f"videos/{safe_file_name(level)}{suffix}" for level, (_, suffix) in videos.items()}
@@ -51,9 +52,11 @@ def write_report(
             results["artifacts"].pop(key)
     if trajectories:
         write_atomic(out / TRAJECTORIES, trajectories_npz(trajectories))
-        results["artifacts"]["trajectories"] = TRAJECTORIES
+        write_atomic(out / TRAJECTORIES_PLOT, plots.plot_trajectories(results, trajectories))
+        results["artifacts"] |= {"trajectories": TRAJECTORIES, "trajectories_plot": TRAJECTORIES_PLOT}
     else:
         (out / TRAJECTORIES).unlink(missing_ok=True)
+        (out / TRAJECTORIES_PLOT).unlink(missing_ok=True)
     write_atomic(out / "results.csv", results_csv(results).encode())
     write_atomic(out / "results.png", plots.plot_results(results))
     write_atomic(out / "results.json", (json.dumps(results, indent=2) + "\n").encode())

@@ -1,5 +1,5 @@
-"""Figures of an evaluation: stage-wise success per level, the map of evaluation positions, learning curves,
-open-loop replays.
+"""Figures of an evaluation: stage-wise success per level, the map of evaluation positions, every trial's
+path, learning curves, open-loop replays.
 
 Built on matplotlib's object-oriented API with the Agg canvas, so nothing touches pyplot's global
 state or needs a display. Each function returns PNG bytes (the caller writes them atomically).
@@ -8,14 +8,16 @@ state or needs a display. Each function returns PNG bytes (the caller writes the
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
+import torch
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Rectangle
 
+from cage.data.actions import rot6d_to_matrix
 from cage.utils import figure_png
 
 STAGE_COLORS = ("#4c72b0", "#dd8452", "#55a868", "#c44e52", "#8172b3")
@@ -109,6 +111,52 @@ def plot_positions(document: Mapping[str, Any]) -> bytes:
     handles, labels = axes[0].get_legend_handles_labels()
     figure.legend(handles, labels, loc="outside lower center", ncols=len(objects), fontsize=8, frameon=False)
     return figure_png(figure)
+
+
+def plot_trajectories(results: Mapping[str, Any], trajectories: Mapping[str, Sequence[Any]]) -> bytes:
+    """Every trial's observed TCP path, a row per level: the top view, the height, the rotation from the
+    start pose and the gripper width over control steps, coloured by the furthest stage the trial reached.
+
+    Args:
+        results: the evaluation's ``results.json`` content (its stages and per-level records).
+        trajectories: level -> one `Trajectory` per record, in trial order.
+    """
+    stages, levels = list(results["stages"]), [level for level in results["levels"] if level in trajectories]
+    colors = ["#9a9a9a", *(_color(i) for i in range(len(stages)))]  # reached nothing, then each stage
+    figure = Figure(figsize=(13.0, 0.6 + 2.5 * len(levels)), layout="constrained")
+    FigureCanvasAgg(figure)
+    axes = figure.subplots(len(levels), 4, squeeze=False)
+    for row, level in zip(axes, levels, strict=True):
+        records = results["levels"][level]["records"]
+        for record, trajectory in zip(records, trajectories[level], strict=True):
+            furthest = max((i + 1 for i, s in enumerate(stages) if record["stages"].get(s)), default=0)
+            poses, style = np.asarray(trajectory.poses), {"color": colors[furthest], "lw": 0.9, "alpha": 0.8}
+            steps = np.arange(len(poses))
+            row[0].plot(poses[:, 0], poses[:, 1], **style)
+            row[0].plot(poses[-1:, 0], poses[-1:, 1], "o", ms=3, color=colors[furthest])
+            row[1].plot(steps, poses[:, 2], **style)
+            row[2].plot(steps, np.degrees(_angle_from_start(poses[:, 3:9])), **style)
+            row[3].plot(steps, poses[:, 9], **style)
+        row[0].set_aspect("equal", adjustable="datalim")
+        for ax, label in zip(row, ("y (m)", "z (m)", "rotation from start (deg)", "width (m)"), strict=True):
+            ax.set_ylabel(label)
+            ax.grid(alpha=0.3)
+        row[0].set_title(f"{level}: top view (end: dot)", fontsize=9, loc="left")
+    axes[-1][0].set_xlabel("x (m)")
+    for ax in axes[-1][1:]:
+        ax.set_xlabel("control step")
+    for furthest, label in enumerate(["reached nothing", *stages]):
+        axes[0][3].plot([], [], color=colors[furthest], label=label)
+    axes[0][3].legend(title="furthest stage", fontsize=7, title_fontsize=7, loc="best")
+    figure.suptitle(f"{results['task']}: every trial's TCP path ({results['policy']['name']})")
+    return figure_png(figure)
+
+
+def _angle_from_start(rot6d: np.ndarray) -> np.ndarray:
+    """(T, 6) rotations (the first two rows of each matrix) -> (T,) angle (rad) from the first."""
+    matrices = rot6d_to_matrix(torch.from_numpy(np.asarray(rot6d, np.float64))).numpy()
+    cosine = (np.einsum("ij,tij->t", matrices[0], matrices) - 1.0) / 2.0  # (trace(R0^T Rt) - 1) / 2
+    return np.arccos(np.clip(cosine, -1.0, 1.0))
 
 
 def plot_curve(document: Mapping[str, Any]) -> bytes:

@@ -23,13 +23,7 @@ BASE_Z = np.array([0.0, 0.0, 1.0])
 TURN_ROTATION = axis_angle(np.array([1.0, 0.0, -1.0]) / np.sqrt(2.0), np.pi / 2) @ HOME_ROTATION
 CORRIDOR_LENGTH = 0.30  # m behind the cup's centre that the gripper's body sweeps on the approach
 CORRIDOR_HALF_WIDTH = 0.085  # m: half the palm's length along the fingers, plus a margin
-# The pour's choices no camera shows before they are made (how high to carry, how far to tilt, how long to
-# hold the cup tilted) vary little, as Transport's carry does: a policy that sees T_o frames cannot tell
-# wide ranges apart and averages them.
-CARRY_HEIGHT = (0.18, 0.20)  # m, TCP above the table
-TILT_DEGREES = (130.0, 136.0)  # how far the cup is turned to pour (upright: 0)
-MOUTH_HEIGHT = (0.115, 0.125)  # m, the tilted cup's mouth above the table
-HOLD_TICKS = (14, 17)  # control ticks the tilted cup is held while the balls run out (17 excluded)
+TILT_DEGREES = (125.0, 140.0)  # how far the cup is turned to pour (upright: 0)
 
 
 class DumpingExpert(ScriptedExpert):
@@ -41,8 +35,9 @@ class DumpingExpert(ScriptedExpert):
     depth and roll, carry height, the tilt angle and how long the cup is held tilted, the spot on the pad.
     """
 
-    # 2: the first turn passes TURN_ROTATION (it was a coin flip); 3: the pour's choices vary little.
-    revision = 3
+    # 2: the first turn passes TURN_ROTATION (it was a coin flip). A narrower pour (carry height, tilt,
+    # mouth height, hold) was tried and not kept: docs/learning-on-cpu.md.
+    revision = 2
 
     def plan(self) -> Iterator[Waypoint]:
         env, rng = self.env, self.rng
@@ -65,7 +60,7 @@ class DumpingExpert(ScriptedExpert):
         yield Waypoint(grasp, side, 0.0, min_ticks=5)  # close
         yield Waypoint(grasp, side, 0.0, min_ticks=3)
 
-        carry_height = float(rng.uniform(*CARRY_HEIGHT))
+        carry_height = float(rng.uniform(0.17, 0.21))
         lift = grasp + np.array([0.0, 0.0, carry_height - grasp[2]])
         yield Waypoint(lift, side, 0.0)
 
@@ -81,12 +76,12 @@ class DumpingExpert(ScriptedExpert):
         poured = axis_angle(forward, -direction * tilt) @ side
         axis = poured[:, 0]  # the cup's axis is the tool's x
         mouth = bowl + rng.normal(0.0, 0.006) * left
-        mouth[2] = rng.uniform(*MOUTH_HEIGHT)
+        mouth[2] = rng.uniform(0.11, 0.13)
         pivot = mouth - mouth_offset * axis
         yield Waypoint(pivot, side, 0.0)
         yield Waypoint(pivot, axis_angle(forward, -direction * tilt / 2) @ side, 0.0, min_ticks=4)
         yield Waypoint(pivot, poured, 0.0, min_ticks=6)
-        yield Waypoint(pivot, poured, 0.0, min_ticks=int(rng.integers(*HOLD_TICKS)))  # let the balls run out
+        yield Waypoint(pivot, poured, 0.0, min_ticks=int(rng.integers(12, 18)))  # let the balls run out
 
         # Upright again, then over the pad and down until the cup stands on it.
         yield Waypoint(pivot, side, 0.0)

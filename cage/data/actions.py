@@ -44,6 +44,12 @@ def rot6d_to_matrix(rot6d: torch.Tensor) -> torch.Tensor:
     return torch.stack([b1, b2, b3], dim=-2)
 
 
+def rotation_angle(r0: torch.Tensor, r1: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) rotations -> (...) angle (rad) of the rotation from ``r0`` to ``r1``."""
+    cos = (((r0 * r1).sum((-2, -1)) - 1) / 2).clamp(-1.0, 1.0)  # trace(r0^T r1) = sum of r0 * r1
+    return torch.acos(cos)
+
+
 def pose10_to_matrix(pose10: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(..., 10) -> homogeneous pose (..., 4, 4) and gripper width (...)."""
     pose = torch.zeros(*pose10.shape[:-1], 4, 4, dtype=pose10.dtype, device=pose10.device)

@@ -17,7 +17,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Rectangle
 
-from cage.data.actions import rot6d_to_matrix
+from cage.data.actions import rot6d_to_matrix, rotation_angle
 from cage.utils import figure_png
 
 STAGE_COLORS = ("#4c72b0", "#dd8452", "#55a868", "#c44e52", "#8172b3")
@@ -154,9 +154,8 @@ def plot_trajectories(results: Mapping[str, Any], trajectories: Mapping[str, Seq
 
 def _angle_from_start(rot6d: np.ndarray) -> np.ndarray:
     """(T, 6) rotations (the first two rows of each matrix) -> (T,) angle (rad) from the first."""
-    matrices = rot6d_to_matrix(torch.from_numpy(np.asarray(rot6d, np.float64))).numpy()
-    cosine = (np.einsum("ij,tij->t", matrices[0], matrices) - 1.0) / 2.0  # (trace(R0^T Rt) - 1) / 2
-    return np.arccos(np.clip(cosine, -1.0, 1.0))
+    matrices = rot6d_to_matrix(torch.from_numpy(np.asarray(rot6d, np.float64)))
+    return rotation_angle(matrices[:1], matrices).numpy()
 
 
 def plot_curve(document: Mapping[str, Any]) -> bytes:

@@ -53,6 +53,12 @@ ENSEMBLE_K = (0.05, 0.05, -0.1)
 # One coefficient for all three groups, or one per group (None: no averaging there, the newest chunk's).
 EnsembleK = float | tuple[float | None, float | None, float | None]
 
+# The simulated benchmark's physics (cage.sim), recorded in every simulated evaluation's settings and part
+# of a study member's fingerprint: success rates of two revisions are not comparable. 2: the fingers'
+# travel limits are stiff (`cage.sim.scene.FINGER_LIMIT_SOLREF`); under 1 a policy could drag them off the
+# palm and hook the cup on one.
+SIMULATOR_REVISION = 2
+
 # The official deployment's ready pose: xyz (0.4, 0, 0.22) m in the robot base frame, the tool pointing
 # down (R = diag(-1, 1, -1), as rot6d), the gripper open 8 cm.
 READY_POSE = (0.4, 0.0, 0.22, -1.0, 0.0, 0.0, 0.0, 1.0, 0.0)

@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from cage.cli import main
+from cage.constants import SIMULATOR_REVISION
 from cage.evaluation import evaluate, evaluate_policy, generate_positions, read_trajectories
 from cage.evaluation.positions import load_positions, recorded_positions_document, to_json
 from cage.sim import load_levels, task_spec
@@ -32,6 +33,7 @@ def test_evaluate_in_the_simulator_writes_every_artifact(policy_folder: Path, tm
     assert list(results["success_rate"]) == levels
     assert results["stages"] == list(task_spec("transport").stages)
     assert results["settings"]["image_size"] == 32 and results["settings"]["levels_file"] == "default"
+    assert results["settings"]["simulator_revision"] == SIMULATOR_REVISION  # which physics made the numbers
     for level in levels:
         records = results["levels"][level]["records"]
         assert len(records) == 2 and all(r["steps"] <= 6 for r in records)

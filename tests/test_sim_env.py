@@ -11,7 +11,7 @@ from cage.data.actions import rot6d_to_matrix as torch_rot6d_to_matrix
 from cage.sim import TASKS, TabletopEnv, task_spec
 from cage.sim.geometry import axis_angle, matrix_to_rot6d, pose10, rot6d_to_matrix
 from cage.sim.render import select_gl_backend
-from cage.sim.scene import HOME_ROTATION
+from cage.sim.scene import HOME_ROTATION, MAX_WIDTH
 
 SIZE = 48
 
@@ -79,6 +79,24 @@ def test_the_gripper_follows_absolute_targets(env: TabletopEnv) -> None:
     before = env.target_pose()[0]
     env.step(pose10(np.array([0.3, 0.3, 0.3]), target_rotation, 0.03))
     assert np.linalg.norm(env.target_pose()[0] - before) <= 0.05 + 1e-9
+
+
+def test_the_fingers_stay_on_their_travel_when_the_gripper_is_dragged_across_the_table(
+    env: TabletopEnv,
+) -> None:
+    # A policy may press the open gripper onto the table and move on (the control box allows TCP z = 0,
+    # where the finger tips are 1.5 cm into the table). Soft travel limits once let friction drag both
+    # fingers 10 cm off the palm here, which no gripper can do.
+    env.reset(init={"objects": {"block": {"xy": (0.6, 0.3), "yaw": 0.0}}})
+    down = [(-0.1, MAX_WIDTH)] * 20
+    pressed = down + [(y, MAX_WIDTH) for y in np.linspace(-0.1, 0.2, 30)] + [(0.2, 0.0)] * 10  # (y, width)
+    travel = []
+    for y, width in pressed:
+        env.step(pose10(np.array([0.45, y, 0.0]), HOME_ROTATION, width))
+        travel.append(env.physics.finger_positions())
+    travel = np.array(travel)
+    assert env.tcp_pose()[0][1] > 0.15, "the gripper was dragged along"
+    assert travel.min() > -0.003 and travel.max() < MAX_WIDTH / 2 + 0.003, (travel.min(), travel.max())
 
 
 def test_rot6d_matches_the_training_convention() -> None:

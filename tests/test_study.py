@@ -17,7 +17,9 @@ from pathlib import Path
 import pytest
 
 from cage.cli import main
+from cage.constants import SIMULATOR_REVISION
 from cage.study import RegistryError, StudyError, load_registry, run_study
+from cage.study import registry as registry_module
 from cage.study.report import report_study
 from tests.conftest import ROOT, TINY
 
@@ -68,7 +70,7 @@ def pair_registry(root: Path) -> Path:
 # Registry ------------------------------------------------------------------------------------------
 
 
-def test_the_shipped_registry_loads_and_every_study_member_exists() -> None:
+def test_the_shipped_registry_loads_and_every_study_member_exists(monkeypatch: pytest.MonkeyPatch) -> None:
     registry = load_registry(ROOT / "registry")
     assert set(registry.studies) == {"ablations", "generalization", "obs-horizon", "geo-aug"}
     assert registry.study("ablations").experiments == (
@@ -88,6 +90,10 @@ def test_the_shipped_registry_loads_and_every_study_member_exists() -> None:
     assert (
         smoke.fingerprint == registry.member("transport/cage", registry.preset("smoke"), ("L0",)).fingerprint
     )
+    # Another simulator revision, other success rates: a finished member is not reused across one.
+    monkeypatch.setattr(registry_module, "SIMULATOR_REVISION", SIMULATOR_REVISION + 1)
+    revised = registry.member("transport/cage", registry.preset("smoke"), ("L0",))
+    assert smoke.fingerprint != revised.fingerprint
     # RISE-lite is evaluated with RISE's ensemble (all T_a steps, newer chunks weighing more).
     # RISE's weighs a chunk exp(-0.01 * its age in steps): k per chunk follows the prediction interval.
     for preset, k in (("paper", -0.04), ("cpu", -0.01)):

@@ -26,7 +26,14 @@ from typing import Any
 
 import numpy as np
 
-from cage.constants import ENSEMBLE_HORIZON, ENSEMBLE_K, INFERENCE_INTERVAL, EnsembleK, InferencePrecision
+from cage.constants import (
+    ENSEMBLE_HORIZON,
+    ENSEMBLE_K,
+    INFERENCE_INTERVAL,
+    SIMULATOR_REVISION,
+    EnsembleK,
+    InferencePrecision,
+)
 from cage.evaluation.artifacts import level_video, write_report
 from cage.evaluation.control import Policy, PostProcess
 from cage.evaluation.positions import check_positions, load_positions, positions_document
@@ -216,6 +223,7 @@ class _SimSetup:
             policy, self.spec, self.level_table, make_env, out, trials=trials, seed=seed, config=self.config,
             video=video, batch_size=batch_size, positions=self.layouts,
             settings={
+                "simulator_revision": SIMULATOR_REVISION,
                 "levels_file": self.levels_file, "image_size": size, "jpeg_quality": quality,
                 "device": device, "precision": getattr(policy, "inference_precision", "32-true"),
                 "out": str(out), "positions_file": self.positions_file,

@@ -95,9 +95,14 @@ class Physics:
         """The commanded TCP pose the mocap target holds: position (3,) and rotation (3, 3)."""
         return self._target[0].copy(), quat_to_matrix(self._target[1])
 
+    def finger_positions(self) -> tuple[float, float]:
+        """Each finger's travel from the closed position (m): left, right; both in [0, MAX_WIDTH / 2]."""
+        left, right = self._finger_qpos
+        return float(self.data.qpos[left]), float(self.data.qpos[right])
+
     def width(self) -> float:
         """Measured opening between the finger pads (m)."""
-        return float(self.data.qpos[self._finger_qpos[0]] + self.data.qpos[self._finger_qpos[1]])
+        return sum(self.finger_positions())
 
     def touching(self, geoms_a: Iterable[int], geoms_b: Iterable[int]) -> bool:
         """Whether any geom of ``geoms_a`` is in contact with any geom of ``geoms_b``."""

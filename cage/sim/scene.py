@@ -22,6 +22,12 @@ MAX_WIDTH = 0.10  # m, gripper opening
 FINGER_HALF = (0.010, 0.006, 0.030)  # finger box half extents along tool x, y, z
 FINGER_CENTRE_Z = -0.015  # fingers span tool z in [-0.045, 0.015]: the tips pass the TCP by 1.5 cm
 PALM_HALF = (0.022, 0.068, 0.012)
+# The fingers' travel limits as stiff as the solver allows (a time constant of two physics steps). With
+# MuJoCo's soft defaults (0.02 s), a gripper pressed onto the table or into the cup and moved on dragged
+# its fingers up to 15 cm off the palm, and a cup hooked on a finger pushed into its wall counted as
+# grasped. The experts' demonstrations never touch the limits: they are the same either way.
+FINGER_LIMIT_SOLREF = (2 * TIMESTEP, 1.0)  # time constant, damping ratio
+FINGER_LIMIT_SOLIMP = (0.99, 0.999, 0.001)
 IN_HAND_FOVY = 75.0  # deg
 IN_HAND_POSITION = (0.07, 0.0, -0.085)  # tool frame: beside and behind the palm
 IN_HAND_LOOKAT = (0.0, 0.0, 0.12)  # tool frame: ahead of the finger tips
@@ -125,7 +131,8 @@ def _gripper_xml() -> str:
         f"""
       <body name="finger_{side}" gravcomp="1">
         <joint name="finger_{side}" type="slide" axis="0 {sign} 0" range="0 {MAX_WIDTH / 2}" damping="2"
-               armature="0.01"/>
+               armature="0.01" solreflimit="{_vec(FINGER_LIMIT_SOLREF)}"
+               solimplimit="{_vec(FINGER_LIMIT_SOLIMP)}"/>
         <geom name="finger_{side}" type="box" pos="0 {sign * fy} {FINGER_CENTRE_Z}" size="{fx} {fy} {fz}"
               material="pads" mass="0.05" friction="1.5 0.02 0.0005" condim="4"/>
       </body>"""

@@ -16,7 +16,7 @@ from typing import Any
 
 import yaml
 
-from cage.constants import ENSEMBLE_HORIZON, ENSEMBLE_K, INFERENCE_INTERVAL
+from cage.constants import ENSEMBLE_HORIZON, ENSEMBLE_K, INFERENCE_INTERVAL, SIMULATOR_REVISION
 from cage.evaluation.ensemble import TemporalEnsemble
 
 EXPERIMENTS_FILE, STUDIES_FILE, PRESETS_FILE = "experiments.yaml", "studies.yaml", "presets.yaml"
@@ -153,6 +153,7 @@ class Registry:
             "args": preset.args, "task": exp.task,
             "episodes": preset.episodes, "image_size": preset.image_size,
             "levels_file": exp.levels, "levels": levels, "trials": trials, "max_steps": preset.max_steps,
+            "simulator_revision": SIMULATOR_REVISION,
         }  # fmt: skip
         interval = INFERENCE_INTERVAL if preset.inference_interval is None else preset.inference_interval
         ensemble = exp.ensemble_at(interval)

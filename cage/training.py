@@ -14,9 +14,11 @@ import torch
 from jsonargparse import lazy_instance
 from lightning.pytorch.cli import LightningCLI
 from lightning.pytorch.loggers import MLFlowLogger
+from lightning.pytorch.utilities import rank_zero_warn
 
 from cage.callbacks import ExportPolicy, SamplesPerSecond, TrackedConfig
 from cage.data.datamodule import DemoDataModule
+from cage.data.manifest import resolve_shards
 from cage.policies.base import DiffusionPolicy
 from cage.tracking import check_tracking_uri, default_tracking_uri
 
@@ -48,6 +50,24 @@ class CageCLI(LightningCLI):
         for logger in self.trainer.loggers:
             if isinstance(logger, MLFlowLogger):
                 check_tracking_uri(logger._tracking_uri)
+
+    def before_fit(self) -> None:
+        # Demonstrations of cage's simulator that an older expert wrote: trainable, but the policy learns
+        # motions the expert no longer makes (a study refuses them).
+        shard_set = resolve_shards(self.datamodule.shards)
+        source = shard_set.manifest.get("source")
+        if not isinstance(source, dict) or source.get("generator") != "cage.sim":
+            return  # converted or hand-written demonstrations: nothing to compare with
+        from cage.data.sources.sim import outdated
+        from cage.sim import TASKS
+
+        task = source.get("task")
+        reason = f"its task {task!r} is none of {TASKS}" if task not in TASKS else outdated(source, task)
+        if reason is not None:
+            rank_zero_warn(
+                f"{shard_set.manifest_path}: {reason}; `cage data generate --task {task} --out DIR` writes "
+                "the current expert's demonstrations"
+            )
 
 
 class MetaCLI(CageCLI):

@@ -3,6 +3,9 @@
 
 from __future__ import annotations
 
+import json
+import shutil
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +15,7 @@ import torch
 from cage.cli import main
 from cage.constants import ACTION, EPISODE_INDEX, FRAME_INDEX
 from cage.data.datamodule import DemoDataModule, split_episodes
+from cage.data.manifest import MANIFEST_NAME
 from cage.data.shards import iter_episodes, resolve_shards
 from cage.data.sources.sim import generate
 from cage.data.spec import DataSpec
@@ -19,6 +23,7 @@ from cage.data.windows import chunk_reach
 from cage.evaluation.positions import demo_positions, load_positions
 from cage.sim.experts import transport as transport_expert
 from cage.sim.experts.transport import TransportExpert
+from tests.conftest import TINY, TRANSPORT
 
 SIZE = 32
 
@@ -90,6 +95,28 @@ def test_parallel_workers_write_the_same_episodes(sim_shards: Path, tmp_path: Pa
         assert a.metadata == b.metadata
         np.testing.assert_array_equal(a.action, b.action)
         np.testing.assert_array_equal(a.proprio, b.proprio)
+
+
+def test_a_fit_on_demonstrations_an_older_expert_wrote_warns_and_names_the_field(
+    sim_shards: Path, tmp_path: Path
+) -> None:
+    def fit(shards: Path) -> list[str]:
+        args = ["fit", "--config", TRANSPORT, "--config", TINY, "--data.shards", str(shards)]
+        args += ["--trainer.fast_dev_run", "true", "--trainer.default_root_dir", str(tmp_path)]
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            assert main(args) == 0
+        return [str(w.message) for w in caught if "'source." in str(w.message)]
+
+    assert fit(sim_shards) == []
+    older = tmp_path / "older"
+    shutil.copytree(sim_shards, older)
+    manifest = json.loads((older / MANIFEST_NAME).read_text())
+    manifest["source"]["expert_revision"] = TransportExpert.revision - 1
+    (older / MANIFEST_NAME).write_text(json.dumps(manifest))
+    (message,) = fit(older)
+    assert message.startswith(f"{older / MANIFEST_NAME}: field 'source.expert_revision' is ")
+    assert f"TransportExpert revision {TransportExpert.revision}" in message
 
 
 def test_failed_expert_episodes_are_not_kept(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

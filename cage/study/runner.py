@@ -367,7 +367,7 @@ def ensure_data(task: str, preset: Preset, data_root: Path) -> Path:
             )
             generate(task, preset.episodes, str(folder), workers=workers, image_size=preset.image_size)
             return folder
-    from cage.data.sources.sim import generated_source
+    from cage.data.sources.sim import outdated
 
     manifest = load_manifest(manifest_path)
     size = manifest["cameras"]["fixed"]["height"]
@@ -377,21 +377,9 @@ def ensure_data(task: str, preset: Preset, data_root: Path) -> Path:
             f"but preset {preset.name!r} asks "
             f"for {preset.episodes} at {preset.image_size} px; remove {folder} to regenerate it"
         )
-    # Demonstrations an older expert wrote would train a policy on motions this cage no longer makes.
-    recorded, expected = manifest.get("source"), generated_source(task, preset.image_size)
-    expert = f"{expected['expert']} revision {expected['expert_revision']}"
-    current = f"this cage's {task} demonstrations come from {expert}"
-    if recorded is None:
-        raise StudyError(
-            f"{manifest_path}: no field 'source' (the set was written before cage recorded which expert made "
-            f"it), but {current}; remove {folder} to regenerate it"
-        )
-    for field in ("generator", "task", "expert", "expert_revision"):
-        if recorded.get(field) != expected[field]:
-            raise StudyError(
-                f"{manifest_path}: field 'source.{field}' is {recorded.get(field)!r}, but {current}; "
-                f"remove {folder} to regenerate it"
-            )
+    reason = outdated(manifest.get("source"), task)
+    if reason is not None:
+        raise StudyError(f"{manifest_path}: {reason}; remove {folder} to regenerate it")
     return folder
 
 

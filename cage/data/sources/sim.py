@@ -16,6 +16,7 @@ import multiprocessing
 import multiprocessing.util
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -84,6 +85,21 @@ def generated_source(task: str, image_size: int, seed: int = 0) -> dict[str, obj
         "image_size": image_size,
         "first_seed": seed,
     }
+
+
+def outdated(source: Any, task: str) -> str | None:
+    """Why demonstrations whose manifest records ``source`` are not what this cage's ``task`` expert makes
+    (None: they are). A policy trained on them would learn motions the expert no longer makes."""
+    expected = generated_source(task, image_size=0)
+    expert = f"{expected['expert']} revision {expected['expert_revision']}"
+    current = f"this cage's {task} demonstrations come from {expert}"
+    if not isinstance(source, dict):
+        written = "the set was written before cage recorded which expert made it"
+        return f"no field 'source' ({written}), but {current}"
+    for field in ("generator", "task", "expert", "expert_revision"):
+        if source.get(field) != expected[field]:
+            return f"field 'source.{field}' is {source.get(field)!r}, but {current}"
+    return None
 
 
 def demonstrations(

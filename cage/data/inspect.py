@@ -29,7 +29,7 @@ import torch
 import yaml
 
 from cage.constants import CONFIG_FILENAME, IMAGES
-from cage.data.actions import ActionCodec, invert_pose, pose10_to_matrix
+from cage.data.actions import ActionCodec, pose10_to_matrix, rotation_angle
 from cage.data.augment import center_crop, sample_seed
 from cage.data.checks import Problem, find_problems
 from cage.data.datamodule import DemoDataModule
@@ -315,9 +315,8 @@ class _Ranges:
                 self.normalized[name].append(encoded.reshape(-1, 10).numpy())
                 self.physical[name].append(poses.double().numpy())
                 pose, _ = pose10_to_matrix(window)
-                relative = invert_pose(reference)[:, None] @ pose  # (T, T_x, 4, 4)
-                cos = ((relative[..., 0, 0] + relative[..., 1, 1] + relative[..., 2, 2] - 1) / 2).clamp(-1, 1)
-                self.rotation[name] = max(self.rotation[name], math.degrees(float(torch.arccos(cos).max())))
+                angle = rotation_angle(reference[:, None, :3, :3], pose[..., :3, :3])  # (T, T_x) from "now"
+                self.rotation[name] = max(self.rotation[name], math.degrees(float(angle.max())))
                 if name == "action":
                     chunks = encoded.float().numpy()
         return chunks

@@ -58,6 +58,8 @@ EnsembleK = float | tuple[float | None, float | None, float | None]
 # travel limits are stiff (`cage.sim.scene.FINGER_LIMIT_SOLREF`); under 1 a policy could drag them off the
 # palm and hook the cup on one.
 SIMULATOR_REVISION = 2
+# The `source.generator` of the shard sets `cage data generate` writes from the simulator's experts.
+SIM_GENERATOR = "cage.sim"
 
 # The official deployment's ready pose: xyz (0.4, 0, 0.22) m in the robot base frame, the tool pointing
 # down (R = diag(-1, 1, -1), as rot6d), the gripper open 8 cm.

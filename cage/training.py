@@ -17,6 +17,7 @@ from lightning.pytorch.loggers import MLFlowLogger
 from lightning.pytorch.utilities import rank_zero_warn
 
 from cage.callbacks import ExportPolicy, SamplesPerSecond, TrackedConfig
+from cage.constants import SIM_GENERATOR
 from cage.data.datamodule import DemoDataModule
 from cage.data.manifest import resolve_shards
 from cage.policies.base import DiffusionPolicy
@@ -56,14 +57,14 @@ class CageCLI(LightningCLI):
         # motions the expert no longer makes (a study refuses them).
         shard_set = resolve_shards(self.datamodule.shards)
         source = shard_set.manifest.get("source")
-        if not isinstance(source, dict) or source.get("generator") != "cage.sim":
+        if not isinstance(source, dict) or source.get("generator") != SIM_GENERATOR:
             return  # converted or hand-written demonstrations: nothing to compare with
         from cage.data.sources.sim import outdated
         from cage.sim import TASKS
 
-        task = source.get("task")
-        reason = f"its task {task!r} is none of {TASKS}" if task not in TASKS else outdated(source, task)
+        reason = outdated(source)
         if reason is not None:
+            task = source.get("task") if source.get("task") in TASKS else "TASK"
             rank_zero_warn(
                 f"{shard_set.manifest_path}: {reason}; `cage data generate --task {task} --out DIR` writes "
                 "the current expert's demonstrations"

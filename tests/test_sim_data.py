@@ -17,7 +17,7 @@ from cage.constants import ACTION, EPISODE_INDEX, FRAME_INDEX
 from cage.data.datamodule import DemoDataModule, split_episodes
 from cage.data.manifest import MANIFEST_NAME
 from cage.data.shards import iter_episodes, resolve_shards
-from cage.data.sources.sim import generate
+from cage.data.sources.sim import generate, generated_source, outdated
 from cage.data.spec import DataSpec
 from cage.data.windows import chunk_reach
 from cage.evaluation.positions import demo_positions, load_positions
@@ -117,6 +117,17 @@ def test_a_fit_on_demonstrations_an_older_expert_wrote_warns_and_names_the_field
     (message,) = fit(older)
     assert message.startswith(f"{older / MANIFEST_NAME}: field 'source.expert_revision' is ")
     assert f"TransportExpert revision {TransportExpert.revision}" in message
+
+
+def test_outdated_names_the_field_that_differs_from_this_cages_expert() -> None:
+    current = generated_source("transport", image_size=SIZE, seed=5)
+    assert outdated(current) is None and outdated(current, "transport") is None
+    other_task = outdated(current, "dumping")
+    assert other_task.startswith("field 'source.task' is 'transport', but this cage's dumping")
+    unknown = outdated({**current, "task": "stacking"})
+    assert unknown.startswith("field 'source.task' is 'stacking', none of this cage's tasks (")
+    assert outdated(None, "transport").startswith("no field 'source'")
+    assert outdated(None).startswith("field 'source.task' is None, none of")
 
 
 def test_failed_expert_episodes_are_not_kept(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

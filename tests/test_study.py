@@ -295,7 +295,8 @@ def test_study_resumes_and_refuses_a_changed_member_unless_forced(tmp_path: Path
     assert not again.trained and again.run_id == first.run_id  # finished: skipped, nothing retrained
 
     registry = tiny_registry(tmp_path, [*SMOKE_ARGS, "--model.init_args.lr=0.001"])
-    with pytest.raises(StudyError, match="changed since they ran: transport/tiny.*--force"):
+    revision = rf"the simulator's revision \(now {SIMULATOR_REVISION}\)"
+    with pytest.raises(StudyError, match=f"changed since they ran: transport/tiny.*{revision}.*--force"):
         run_study("tiny", "smoke", registry=registry, **common)
     # A forced retrain that fails (here at once) leaves the finished run in place and in the report.
     client = MlflowClient(uri)

@@ -29,6 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from cage import tracking
+from cage.constants import SIMULATOR_REVISION
 from cage.study.registry import Member, Preset, Registry, Study, load_registry
 from cage.utils import safe_file_name
 
@@ -191,6 +192,8 @@ def run_study(
     if changed and not force:
         raise StudyError(
             f"study {name!r} ({preset}): member(s) changed since they ran: {'; '.join(changed)}. "
+            "A fingerprint covers what a member's configs set, the preset's protocol and the simulator's "
+            f"revision (now {SIMULATOR_REVISION}). "
             "Pass --force to retrain them (their old runs are kept, marked superseded)."
         )
     if parent is None:

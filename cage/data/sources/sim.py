@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from cage.constants import SIM_GENERATOR
 from cage.data.episode import Episode
 from cage.sim import CAMERAS, TASKS, TabletopEnv
 from cage.sim.experts import EXPERTS, seeded_rollout
@@ -78,7 +79,7 @@ def generated_source(task: str, image_size: int, seed: int = 0) -> dict[str, obj
     revision, the image size and the first candidate seed."""
     expert = EXPERTS[task]
     return {
-        "generator": "cage.sim",
+        "generator": SIM_GENERATOR,
         "task": task,
         "expert": expert.__name__,
         "expert_revision": expert.revision,
@@ -87,9 +88,14 @@ def generated_source(task: str, image_size: int, seed: int = 0) -> dict[str, obj
     }
 
 
-def outdated(source: Any, task: str) -> str | None:
-    """Why demonstrations whose manifest records ``source`` are not what this cage's ``task`` expert makes
-    (None: they are). A policy trained on them would learn motions the expert no longer makes."""
+def outdated(source: Any, task: str | None = None) -> str | None:
+    """Why demonstrations whose manifest records ``source`` are not what this cage's expert of ``task``
+    (None: the task ``source`` names) makes; None when they are. A policy trained on them would learn
+    motions the expert no longer makes."""
+    if task is None:
+        task = source.get("task") if isinstance(source, dict) else None
+        if task not in TASKS:
+            return f"field 'source.task' is {task!r}, none of this cage's tasks ({', '.join(TASKS)})"
     expected = generated_source(task, image_size=0)
     expert = f"{expected['expert']} revision {expected['expert_revision']}"
     current = f"this cage's {task} demonstrations come from {expert}"

@@ -18,6 +18,7 @@ from torch import nn
 
 from cage import tracking
 from cage.constants import ACTION, CONFIG_FILENAME, ENSEMBLE_HORIZON, InferencePrecision
+from cage.utils import software_versions
 
 RECORDED_KEYS = ("seed_everything", "trainer", "data", "model", "ckpt_path")
 
@@ -203,6 +204,7 @@ class TrackedConfig(SaveConfigCallback):
             f"{tracking.TAG}policy": type(pl_module).__name__,
             f"{tracking.TAG}configs": ",".join(tracking.display_path(f) for f in config_files),
             **tracking.git_tags(),
+            **{f"{tracking.TAG}software.{name}": v for name, v in software_versions().items()},
         }
         if (preset := tracking.preset_name(config_files)) and f"{tracking.TAG}preset" not in existing:
             tags[f"{tracking.TAG}preset"] = preset

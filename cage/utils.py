@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import importlib.metadata
 import io
 import os
+import platform
 import re
 import shutil
 import sys
@@ -17,6 +19,10 @@ from typing import Any, TypeVar
 from tqdm.auto import tqdm
 
 _Fn = TypeVar("_Fn", bound=Callable[..., Any])
+
+# Distributions whose version shapes a run's figures: the kernels, the simulator's physics and rendering,
+# the JPEG codec of the shards.
+RECORDED_DISTRIBUTIONS = ("cage", "torch", "lightning", "numpy", "mujoco", "pillow", "simplejpeg")
 
 
 def float32_math(fn: _Fn) -> _Fn:
@@ -121,3 +127,13 @@ def atomic_directory(target: Path, overwrite: bool = True) -> Iterator[Path]:
             os.replace(tmp, target)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+def software_versions() -> dict[str, str]:
+    """Python's version and those of `RECORDED_DISTRIBUTIONS` that are installed, e.g. for a results file:
+    the same weights and seeds give other figures on another MuJoCo, torch or CPU."""
+    versions = {"python": platform.python_version()}
+    for name in RECORDED_DISTRIBUTIONS:
+        with contextlib.suppress(importlib.metadata.PackageNotFoundError):
+            versions[name] = importlib.metadata.version(name)
+    return versions

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import mujoco
 import numpy as np
 import pytest
 import torch
@@ -34,6 +35,7 @@ def test_evaluate_in_the_simulator_writes_every_artifact(policy_folder: Path, tm
     assert results["stages"] == list(task_spec("transport").stages)
     assert results["settings"]["image_size"] == 32 and results["settings"]["levels_file"] == "default"
     assert results["settings"]["simulator_revision"] == SIMULATOR_REVISION  # which physics made the numbers
+    assert results["settings"]["software"]["mujoco"] == mujoco.__version__  # and which MuJoCo ran it
     for level in levels:
         records = results["levels"][level]["records"]
         assert len(records) == 2 and all(r["steps"] <= 6 for r in records)

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import importlib.metadata
 import json
+import platform
 import socket
 from pathlib import Path
 
@@ -63,6 +65,8 @@ def test_fit_records_config_tags_metrics_and_artifacts(tracked_fit: dict, synthe
     manifest = json.loads((synthetic_shards / "manifest.json").read_text())
     assert tags["cage.data_manifest_sha256"] == tracking.manifest_sha256(manifest)
     assert len(tags["cage.git_commit"]) == 40 and tags["cage.git_dirty"] in ("true", "false")
+    assert tags["cage.software.torch"] == importlib.metadata.version("torch")
+    assert tags["cage.software.python"] == platform.python_version()
     for name in ("train/loss", "val/loss", "train/lr", "train/samples_per_sec"):
         assert name in metrics, name
     assert metrics["train/samples_per_sec"] > 0

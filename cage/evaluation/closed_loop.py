@@ -41,7 +41,7 @@ from cage.evaluation.recorded import RecordedFrames, recorded_image_size
 from cage.evaluation.records import TrialRecord
 from cage.evaluation.report import EvaluationSpec, build_results
 from cage.evaluation.rollout import Env, RolloutConfig, rollout_batch
-from cage.utils import progress_bar, refuse_to_replace
+from cage.utils import progress_bar, refuse_to_replace, software_versions
 
 SIM_API = ("TASKS", "TabletopEnv", "load_levels", "task_spec")  # what evaluate uses of cage.sim
 PROGRESS_FORMAT = "{l_bar}{bar}| {n:.1f}/{total_fmt} trials [{elapsed}<{remaining}{postfix}]"
@@ -314,9 +314,10 @@ def run_evaluation(
                 bar.set_postfix(level=name, success=sum(r.success for r in records[name]))
     wall_s = time.perf_counter() - start
 
+    settings = {"batch_size": batch_size, **(settings or {}), "software": software_versions()}
     results = build_results(
         spec, records, config, policy, seed, wall_s,
-        levels=levels, settings={"batch_size": batch_size, **(settings or {})},
+        levels=levels, settings=settings,
         policy_info=policy_info, postprocess=postprocess,
     )  # fmt: skip
     trajectories = {name: [r.trajectory for r in level_records] for name, level_records in records.items()}

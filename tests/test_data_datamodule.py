@@ -30,6 +30,7 @@ from cage.data import shards
 from cage.data.actions import pose10_to_matrix
 from cage.data.augment import Augmenter, center_crop, eval_transform, preprocess_frames
 from cage.data.datamodule import DemoDataModule, split_episodes
+from cage.data.episode import Episode
 from cage.data.manifest import verify_shards
 from cage.data.shards import ShardError, iter_episodes, resolve_shards, write_shards
 from cage.data.sources.synthetic import synthetic_episodes
@@ -517,3 +518,46 @@ def test_verify_shards_reads_poses_and_names_the_shard_and_episode(shard_dir, tm
                 target.addfile(member, source.extractfile(member))
     with pytest.raises(ShardError, match=r"shard-000001\.tar: episode ep000002 has no 'proprio\.npy'"):
         verify_shards(resolve_shards(broken), SPEC.cameras)
+
+
+def _sliding_episode(num_frames=40, moving=30):
+    """x moves 3 mm a frame for ``moving`` frames, then holds; y and z never move; each command is the
+    next measured pose."""
+    proprio = np.stack([_pose(x=0.003 * min(t, moving)) for t in range(num_frames)])
+    action = np.concatenate([proprio[1:], proprio[-1:]])
+    return Episode(
+        frames={"fixed": np.zeros((num_frames, 8, 8, 3), np.uint8)},
+        proprio=proprio,
+        action=action,
+        timestamps=np.arange(num_frames) / 10.0,
+    )
+
+
+@pytest.mark.parametrize("filter_frames", [False, True])
+def test_default_reach_is_the_longest_served_move_whatever_the_frame_filter(tmp_path, filter_frames):
+    write_shards([_sliding_episode(), _sliding_episode(moving=20)], tmp_path / "set", progress=False)
+    spec = DataSpec(("fixed",), obs_horizon=1, action_horizon=4, image_size=8, resize_size=8)
+    datamodule = make_datamodule(
+        tmp_path / "set", filter_frames=filter_frames, spec=spec, val_episodes=0, color_jitter=False
+    )
+    served = torch.cat([batch[ACTION][..., :3] for batch in datamodule.train_dataloader()])
+    # The filter serves moves of 6 mm between kept frames where the recording has 3 mm: the reach
+    # follows, so the targets fill DDIM's clip range along x and none leaves it.
+    assert served[..., 0].abs().max().item() == pytest.approx(1.0, abs=1e-5)
+    # y and z never move: they get a scale all the same, and their targets stay zero.
+    assert datamodule.action_codec.reach[1:].tolist() == pytest.approx([1e-3, 1e-3])
+    assert served[..., 1:].abs().max().item() < 1e-3
+
+
+def test_an_empty_pose_array_is_a_shard_error_naming_the_shard_and_episode(shard_dir, tmp_path):
+    broken = shutil.copytree(shard_dir, tmp_path / "set")
+    shard = broken / "shard-000001.tar"
+    with tarfile.open(shard_dir / "shard-000001.tar") as source, tarfile.open(shard, "w") as target:
+        for member in source.getmembers():
+            if member.name == "ep000002.action.npy":
+                member.size = 0  # a member whose write was cut off
+            target.addfile(member, source.extractfile(member))
+    with pytest.raises(ShardError, match=r"000001\.tar: episode ep000002 has an unreadable 'action\.npy'"):
+        verify_shards(resolve_shards(broken), SPEC.cameras)
+    with pytest.raises(ShardError, match=r"cannot read 'action\.npy'"):
+        list(iter_episodes(resolve_shards(broken)))

@@ -98,6 +98,26 @@ def test_more_broken_episodes_are_dropped_with_the_file_named(source, tmp_path) 
     assert "\u00b2.png: frame files are named by their index" in reasons["episode_004"]
 
 
+def test_an_episode_calibrated_unlike_the_first_kept_is_dropped_naming_it(source, tmp_path) -> None:
+    """One folder without cameras.json among calibrated ones: dropped with its folder and the difference,
+    not a failure of the whole conversion in write_shards that names neither folder."""
+    root = tree(tmp_path / "rig", source[:3])
+    np.save(root / "episode_000" / "action.npy", source[0].action[:, :9])  # dropped: not the first kept
+    (root / "episode_002" / "cameras.json").unlink()
+    manifest = convert_folder(str(root), str(tmp_path / "shards"))
+    report = json.loads((Path(manifest).parent / REPORT_NAME).read_text())
+    assert [e["folder"] for e in report["episodes"]] == ["episode_001"]
+    reasons = {d["folder"]: d["reason"] for d in report["dropped"]}
+    assert reasons["episode_002"].startswith(
+        f"{root / 'episode_002'}: cameras differ from the first kept episode's (episode_001): "
+        "fixed.intrinsics is False, not True; fixed.extrinsics is False, not True"
+    )
+    np.save(root / "episode_000" / "action.npy", source[0].action)
+    with pytest.raises(ValueError, match=r"episode_002: cameras differ .* \(episode_000\)"):  # strict
+        convert_folder(str(root), str(tmp_path / "strict"), strict=True)
+    assert not (tmp_path / "strict").exists()
+
+
 def test_strict_stops_at_the_first_broken_episode_and_writes_nothing(source, tmp_path, capsys) -> None:
     root = tree(tmp_path / "rig", source[:2])
     (root / "episode_001" / "fixed" / "000002.png").unlink()

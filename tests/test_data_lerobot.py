@@ -71,13 +71,14 @@ def read_code(frame: np.ndarray) -> int:
     return sum(int(frame[r, c].mean() > 128) << bit for bit, (r, c) in enumerate(inner))
 
 
-def write_video(path, codes, codec: str = "mpeg4", options: dict | None = None) -> None:
+def write_video(path, codes, codec: str = "mpeg4", options: dict | None = None, scale: int = 1) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     with av.open(str(path), mode="w") as container:
         stream = container.add_stream(codec, rate=FPS, options=options or {})  # mpeg4: in every FFmpeg build
-        stream.width, stream.height, stream.pix_fmt = WIDTH, HEIGHT, "yuv420p"
+        stream.width, stream.height, stream.pix_fmt = WIDTH * scale, HEIGHT * scale, "yuv420p"
         for i, value in enumerate(codes):
-            frame = av.VideoFrame.from_ndarray(pattern(value), format="rgb24")
+            image = pattern(value).repeat(scale, axis=0).repeat(scale, axis=1)
+            frame = av.VideoFrame.from_ndarray(image, format="rgb24")
             frame.pts, frame.time_base = i, Fraction(1, FPS)
             container.mux(stream.encode(frame))
         container.mux(stream.encode())
@@ -343,6 +344,22 @@ def test_missing_video_drops_the_episode(copy_of, tmp_path, capsys):
     (dropped,) = json.loads((out / REPORT_NAME).read_text())["dropped"]
     assert dropped["episode_index"] == 1 and "episode_000001.mp4: no such video" in dropped["reason"]
     assert "dropped 1 of 2 episodes" in capsys.readouterr().err
+
+
+def test_an_episode_of_another_video_size_is_dropped_naming_it(copy_of, tmp_path):
+    """write_shards would refuse it as "episode 1", without its LeRobot index, and convert nothing."""
+    root = copy_of("v2.1")
+    key = KEYS["in_hand"]
+    write_video(root / f"videos/chunk-000/{key}/episode_000001.mp4", [0] * LENGTHS[1], scale=2)
+    out = tmp_path / "shards"
+    convert_lerobot(str(root), str(out), CAMERAS, STATE, ACTION)
+    (episode,) = read_back(out)
+    check_episode(episode, 0)
+    (dropped,) = json.loads((out / REPORT_NAME).read_text())["dropped"]
+    assert dropped["episode_index"] == 1 and dropped["reason"].startswith(
+        f"{root} episode 1: cameras differ from the first kept episode's (episode 0): "
+        f"in_hand.height is {2 * HEIGHT}, not {HEIGHT}; in_hand.width is {2 * WIDTH}, not {WIDTH}"
+    )
 
 
 def test_nan_state_drops_the_episode(copy_of, tmp_path):

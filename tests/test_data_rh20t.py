@@ -1,9 +1,11 @@
 """`cage data convert rh20t` (cage/data/sources/rh20t.py) on small trees in RH20T's layout, written here:
-the official filters, camera clocks tens of ms apart, poses and widths per platform, a corrupt frame."""
+the official filters, camera clocks tens of ms apart, poses and widths per platform, a corrupt frame,
+cameras of another size, depth without intrinsics, and worker processes that die."""
 
 from __future__ import annotations
 
 import json
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -11,11 +13,12 @@ import pytest
 from PIL import Image
 
 from cage.cli import main
-from cage.data.manifest import resolve_shards
+from cage.data.manifest import ShardError, check_cameras, resolve_shards
 from cage.data.shards import iter_episodes
 from cage.data.sources.poses import rotation_matrices
 from cage.data.sources.report import REPORT_NAME
-from cage.data.sources.rh20t import RH20TDemoError, convert_rh20t, read_demo
+from cage.data.sources.rh20t import RH20TDemoError, _in_workers, convert_rh20t, read_demo
+from tests import worker_jobs
 
 T0 = 1_718_346_093_000  # ms
 FIXED, IN_HAND = {1: "750612070851", 4: "f0172289"}, {1: "043322070878", 4: "045322071843"}
@@ -152,3 +155,74 @@ def test_a_demo_whose_cameras_never_align_is_dropped_with_its_reason(tmp_path) -
     demo = write_demo(tmp_path, "task_0001_user_0001_scene_0001_cfg_0001", 30, flexiv_poses(30), (500, 1000))
     with pytest.raises(RH20TDemoError, match=rf"{demo.name}: fewer than 2 time steps .* within 10 ms$"):
         read_demo(demo, None, 10.0, False, None)
+
+
+def test_a_demo_whose_cameras_differ_from_the_first_kept_one_is_dropped_naming_it(tmp_path) -> None:
+    """Another image size (no --resize): dropped with its reason, not a failure of the whole conversion
+    in write_shards that names neither demo."""
+    names = [f"task_0001_user_0001_scene_000{i}_cfg_0001" for i in (1, 2, 3)]
+    write_demo(tmp_path, names[0], 15, flexiv_poses(15), (500, 1000), rating=1)  # dropped: not the first
+    for name in names[1:]:
+        write_demo(tmp_path, name, 15, flexiv_poses(15), (500, 1000))
+    for path in (tmp_path / names[2] / f"cam_{FIXED[1]}" / "color").iterdir():
+        with Image.open(path) as image:
+            image.resize((32, 24)).save(path)
+    manifest = convert_rh20t(str(tmp_path), str(tmp_path / "shards"))
+    report = json.loads((Path(manifest).parent / REPORT_NAME).read_text())
+    assert [e["demo"] for e in report["episodes"]] == [names[1]]
+    reasons = {d["demo"]: d["reason"] for d in report["dropped"]}
+    assert reasons[names[2]] == (
+        f"{tmp_path / names[2]}: cameras differ from the first kept demo's ({names[1]}): "
+        "fixed.height is 24, not 12; fixed.width is 32, not 16; every demo needs the same (--resize: one "
+        "shorter side for all)"
+    )
+
+
+def test_depth_without_intrinsics_is_said_and_a_set_with_it_still_reads(tmp_path) -> None:
+    demo = write_demo(tmp_path, "task_0001_user_0001_scene_0001_cfg_0001", 15, flexiv_poses(15), (500, 1000))
+    camera = demo / f"cam_{FIXED[1]}"
+    (camera / "depth").mkdir()
+    for path in (camera / "color").iterdir():
+        Image.fromarray(np.full((12, 16), 700, np.uint16)).save(camera / "depth" / path.name)
+    with pytest.warns(UserWarning, match=r"depth is stored without intrinsics .*\(RISE-lite\) cannot use it"):
+        manifest = convert_rh20t(str(tmp_path), str(tmp_path / "shards"), depth=True)
+    shard_set = resolve_shards(Path(manifest).parent)
+    fixed = shard_set.manifest["cameras"]["fixed"]
+    assert fixed["depth"] and not fixed["intrinsics"]
+    ((_, episode),) = iter_episodes(shard_set)  # what replay and inspect read: the depth left out
+    assert episode.depth == {} and episode.num_frames == 13
+    with pytest.raises(ShardError, match="camera 'fixed' has no depth with intrinsics"):
+        check_cameras(shard_set, ["fixed"], ["fixed"])  # what a point-cloud policy's data asks for
+
+
+def run_briefly(results, seconds: float = 60.0) -> tuple[list, BaseException | None]:
+    """Consume ``results`` in a thread: what it gave and raised, or a failure if it is still waiting."""
+    got: list = []
+    raised: list[BaseException] = []
+
+    def consume() -> None:
+        try:
+            got.extend(results)
+        except BaseException as exc:
+            raised.append(exc)
+
+    thread = threading.Thread(target=consume, daemon=True)
+    thread.start()
+    thread.join(seconds)
+    assert not thread.is_alive(), f"still waiting after {seconds} s: a dead worker hangs the conversion"
+    return got, raised[0] if raised else None
+
+
+def test_a_worker_that_dies_is_an_error_naming_its_demo_not_a_hang() -> None:
+    names = ["demo_a", "demo_b", "demo_c", "demo_d"]
+    got, raised = run_briefly(_in_workers(worker_jobs.exit_in_job_one, [0, 1, 2, 3], names, 2))
+    assert got == [0]  # demo_a finished before demo_b's worker died
+    assert isinstance(raised, ChildProcessError), raised
+    assert str(raised).startswith("demo demo_b: a worker process died converting it")
+    assert "out of memory" in str(raised) and "try fewer --workers" in str(raised)
+
+
+def test_workers_give_the_results_in_job_order() -> None:
+    names = ["demo_a", "demo_b", "demo_c", "demo_d"]
+    got, raised = run_briefly(_in_workers(worker_jobs.later_jobs_finish_first, [0, 1, 2, 3], names, 2))
+    assert raised is None and got == [0, 10, 20, 30]

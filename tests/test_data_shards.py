@@ -248,6 +248,23 @@ def test_shard_missing_a_camera_is_named(episodes, copy_of_set, tmp_path):
         list(iter_episodes(shard_set, cameras=["fixed", "in_hand"]))
 
 
+def test_depth_without_intrinsics_is_left_out_by_default_and_refused_when_asked_for(
+    episodes, shard_dir, tmp_path
+):
+    """RH20T's depth comes without intrinsics: reading such a set (replay, inspect) must not fail on it."""
+    uncalibrated = [dataclasses.replace(e, intrinsics={}) for e in episodes]
+    shard_set = resolve_shards(write_shards(uncalibrated, tmp_path / "set", progress=False).parent)
+    assert shard_set.manifest["cameras"]["fixed"]["depth"]
+    decoded = [episode for _, episode in iter_episodes(shard_set)]
+    assert len(decoded) == NUM_EPISODES and all(episode.depth == {} for episode in decoded)
+    with pytest.raises(ShardError, match="camera 'fixed' has no depth with intrinsics"):
+        list(iter_episodes(shard_set, depth_cameras=["fixed"]))
+    (_, calibrated), *_ = iter_episodes(resolve_shards(shard_dir))  # with intrinsics: decoded by default
+    assert calibrated.depth["fixed"].shape == (NUM_FRAMES, SIZE, SIZE)
+    ((_, in_hand_only),) = iter_episodes(resolve_shards(shard_dir), keys=["ep000000"], cameras=["in_hand"])
+    assert in_hand_only.depth == {}  # only the decoded cameras' depth
+
+
 @pytest.mark.parametrize(("damaged", "message"), [(b"{not json", "cannot read"), (b"[1, 2]", "holds a list")])
 def test_damaged_metadata_in_a_shard_is_named(copy_of_set, damaged, message):
     rewrite_member(copy_of_set / "shard-000000.tar", "ep000001.metadata.json", lambda data: damaged)

@@ -32,7 +32,9 @@ from cage.data.manifest import (
 )
 from cage.data.spec import DataSpec
 from cage.data.stream import EpochDataLoader, WindowStream
-from cage.data.windows import chunk_reach, moving_frames
+from cage.data.windows import action_rows, chunk_reach, moving_frames
+
+MIN_REACH = 1e-3  # m: the default reach of an axis the demonstrations' commands never move along
 
 
 def split_episodes(
@@ -192,15 +194,7 @@ class DemoDataModule(L.LightningDataModule):
         bounds = self._bounds(shard_set, spec.action_frame)
         reach = self.reach
         if reach is None:
-            reach = np.max(
-                [
-                    chunk_reach(
-                        *(a if frames is None else a[frames[e]] for a in poses[e]), spec.action_horizon
-                    )
-                    for e in poses
-                ],
-                axis=0,
-            ).tolist()
+            reach = self._reach(poses, frames, spec.action_horizon)
         self.action_codec = ActionCodec(spec.action_representation, *bounds, reach=reach)
         train, val = split_episodes([e["index"] for e in shard_set.episodes], self.val_episodes, self.seed)
         rank, world_size = (self.trainer.global_rank, self.trainer.world_size) if self.trainer else (0, 1)
@@ -301,6 +295,22 @@ class DemoDataModule(L.LightningDataModule):
             f"changed width > {width:g} m since the last kept one"
         )
         return frames
+
+    def _reach(
+        self,
+        poses: dict[int, tuple[np.ndarray, np.ndarray]],
+        frames: dict[int, np.ndarray] | None,
+        action_horizon: int,
+    ) -> list[float]:
+        """The relative codec's scale: the longest chunk move per axis over the windows that are served."""
+        moves = []
+        for episode, (proprio, action) in poses.items():
+            if frames is not None:  # what `DecodedEpisode.select` serves
+                proprio, action = proprio[frames[episode]], action[action_rows(frames[episode])]
+            moves.append(chunk_reach(proprio, action, action_horizon))
+        # An axis the commands never move along (a planar task) has no scale of its own; any keeps its
+        # offsets, all zero, at zero.
+        return np.maximum(np.max(moves, axis=0), MIN_REACH).tolist()
 
     def _bounds(
         self, shard_set: ShardSet, action_frame: str | None

@@ -280,7 +280,7 @@ def verify_shards(
             for file in ("proprio.npy", "action.npy"):
                 try:
                     array = np.load(io.BytesIO(raw[f"{key}.{file}"]), allow_pickle=False)
-                except ValueError as exc:
+                except (ValueError, EOFError) as exc:  # EOFError: an empty member
                     raise ShardError(f"{shard}: episode {key} has an unreadable '{file}' ({exc})") from exc
                 if array.shape != (num_frames, 10):
                     raise ShardError(

@@ -59,9 +59,11 @@ __all__ = [
     "SHARD_NAME",
     "ShardError",
     "ShardSet",
+    "camera_layout",
     "decode_record",
     "iter_episodes",
     "iter_records",
+    "layout_difference",
     "load_manifest",
     "resolve_shards",
     "verify_shards",
@@ -176,7 +178,7 @@ def _write_staged(
                 episode.validate()
             except ValueError as exc:
                 raise ValueError(f"episode {index}: {exc}") from exc
-            cameras = _camera_layout(episode)
+            cameras = camera_layout(episode)
             if layout is None:
                 layout = cameras
             elif cameras != layout:
@@ -234,7 +236,12 @@ def _write_staged(
     return manifest
 
 
-def _camera_layout(episode: Episode) -> dict[str, dict[str, Any]]:
+def camera_layout(episode: Episode) -> dict[str, dict[str, Any]]:
+    """Camera -> what the manifest records of it: image size, depth and its size, which calibration.
+
+    Every episode of a set must have the same; a converter compares each episode's with its first kept
+    one's (`layout_difference`) to drop a mismatch with its reason rather than fail in `write_shards`.
+    """
     layout = {}
     for camera, frames in episode.frames.items():
         depth = episode.depth.get(camera)
@@ -247,6 +254,20 @@ def _camera_layout(episode: Episode) -> dict[str, dict[str, Any]]:
             "extrinsics": camera in episode.extrinsics,
         }
     return layout
+
+
+def layout_difference(layout: dict[str, dict[str, Any]], first: dict[str, dict[str, Any]]) -> str | None:
+    """What differs between two `camera_layout` results, in words ("fixed.height is 480, not 720; ...");
+    None if nothing."""
+    if set(layout) != set(first):
+        return f"cameras are {sorted(layout)}, not {sorted(first)}"
+    changes = [
+        f"{camera}.{name} is {value}, not {first[camera][name]}"
+        for camera, fields in layout.items()
+        for name, value in fields.items()
+        if value != first[camera][name]
+    ]
+    return "; ".join(changes) or None
 
 
 def _encode_episode(episode: Episode, quality: int) -> dict[str, bytes]:
@@ -309,7 +330,8 @@ def iter_episodes(
         shard_set: the shards to read.
         keys: episode keys to decode (default: all of ``shard_set.episodes``); others are skipped.
         cameras: cameras whose frames to decode (default: all in the manifest).
-        depth_cameras: cameras whose depth to decode (default: all that have depth).
+        depth_cameras: cameras whose depth to decode (default: those of ``cameras`` with depth and
+            intrinsics; depth without intrinsics cannot become points, and is refused when asked for).
 
     Yields:
         (manifest entry, Episode), shard by shard in file order.
@@ -346,9 +368,9 @@ def decode_record(
     where = f"{record.get('__url__')} [{record.get('__key__')}]"
     layout = shard_set.manifest["cameras"]
     cameras = list(layout) if cameras is None else list(cameras)
-    depth_cameras = (
-        [c for c in layout if layout[c]["depth"]] if depth_cameras is None else list(depth_cameras)
-    )
+    if depth_cameras is None:  # a set with unusable depth (RH20T's, without intrinsics) still reads
+        depth_cameras = [c for c in cameras if c in layout and layout[c]["depth"] and layout[c]["intrinsics"]]
+    depth_cameras = list(depth_cameras)
     check_cameras(shard_set, cameras, depth_cameras)
     proprio, action, timestamps = (_load_npy(record, name, where) for name in POSE_FILES)
     if len(timestamps) != entry["num_frames"]:
@@ -416,7 +438,7 @@ def _load_npy(record: dict[str, Any], name: str, where: str) -> np.ndarray:
         raise ShardError(f"{where}: missing '{name}'")
     try:
         return np.load(io.BytesIO(record[name]), allow_pickle=False)
-    except (OSError, ValueError) as exc:
+    except (OSError, ValueError, EOFError) as exc:  # EOFError: an empty member
         raise ShardError(f"{where}: cannot read '{name}' ({exc})") from exc
 
 

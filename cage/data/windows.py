@@ -90,6 +90,23 @@ def moving_frames(
     return np.asarray(kept, dtype=np.int64)
 
 
+def action_rows(frames: np.ndarray) -> np.ndarray:
+    """The recorded rows whose commands the kept ``frames`` take (`DecodedEpisode.select`).
+
+    A kept frame's action is the command that leads to the next kept frame, the one recorded just before
+    it (the last kept frame keeps its own): the kept frame's own command leads only one recorded step on,
+    and a window's actions are the moves between consecutive kept frames, as its observations are.
+
+    Args:
+        frames: int (K,) kept rows, increasing.
+
+    Returns:
+        int64 (K,) rows of the recorded actions.
+    """
+    frames = np.asarray(frames, dtype=np.int64)
+    return np.concatenate([frames[1:] - 1, frames[-1:]])
+
+
 def chunk_reach(proprio: np.ndarray, action: np.ndarray, action_horizon: int) -> np.ndarray:
     """The largest offset of an action chunk from its reference pose along each axis of that pose's frame.
 
@@ -171,21 +188,16 @@ class DecodedEpisode:
         )
 
     def select(self, frames: np.ndarray) -> DecodedEpisode:
-        """The episode made of some of its rows, in increasing order (the frames a filter keeps).
-
-        A kept row's action is the command that leads to the next kept frame, the one recorded just before
-        it (the last row keeps its own): the kept frame's own command leads only one recorded step on, and
-        a window's actions are the moves between consecutive kept frames, as its observations are.
-        """
+        """The episode made of some of its rows, in increasing order (the frames a filter keeps), with the
+        commands that lead from one kept frame to the next (`action_rows`)."""
         rows = torch.from_numpy(np.asarray(frames, dtype=np.int64))
         if len(rows) == 0 or bool((rows[1:] <= rows[:-1]).any()):
             raise ValueError(f"episode {self.index}: select needs increasing rows, got {rows.tolist()[:8]}")
-        leading_on = torch.cat([rows[1:] - 1, rows[-1:]])
         return replace(
             self,
             images={c: take_frames(x, rows) for c, x in self.images.items()},
             proprio=self.proprio[rows],
-            action=self.action[leading_on],
+            action=self.action[torch.from_numpy(action_rows(rows.numpy()))],
             depth={c: d[rows.numpy()] for c, d in self.depth.items()},
             recorded_frames=self.recorded_frames[rows],
         )

@@ -13,9 +13,9 @@
         metadata.json            optional, any JSON object (kept as the episode's metadata)
 
 ``.npy`` files are read with ``allow_pickle=False``. An episode that cannot be converted (a missing
-camera or frame, a corrupt image, an array of the wrong shape, NaN, another image size than the
-first episode's) is dropped with its reason, printed and kept in ``conversion.json`` beside the
-manifest (``strict`` stops at the first instead); a root without episodes is one error naming it.
+camera or frame, a corrupt image, an array of the wrong shape, NaN, image sizes or cameras.json entries
+unlike the first kept episode's) is dropped with its reason, printed and kept in ``conversion.json``
+beside the manifest (``strict`` stops at the first instead); a root without episodes is one error naming it.
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from cage.data.episode import CAMERA_NAME, Episode
+from cage.data.shards import camera_layout, layout_difference
 from cage.data.sources.files import IMAGE_SUFFIXES, read_json_object, read_rgb_frames
 from cage.data.sources.report import write_converted, write_report
 from cage.utils import progress_bar
@@ -127,21 +128,23 @@ def convert_folder(
     dropped: list[dict[str, str]] = []
 
     def episodes() -> Iterator[Episode]:
-        sizes: dict[str, tuple[int, ...]] | None = None
+        first: dict[str, dict[str, Any]] | None = None  # the first kept episode's camera layout
         for folder in progress_bar(folders, desc="converting episode folders", unit="episode"):
             try:
                 episode = read_episode_folder(folder, cameras, fps)
-                shapes = {c: episode.frames[c].shape[1:] for c in cameras}
-                if sizes is not None and shapes != sizes:
+                layout = camera_layout(episode)
+                difference = None if first is None else layout_difference(layout, first)
+                if difference:  # write_shards would refuse it, naming neither folder
                     raise FolderEpisodeError(
-                        f"{folder}: frame sizes {shapes} differ from the first episode's {sizes}"
+                        f"{folder}: cameras differ from the first kept episode's ({kept[0]}): {difference}; "
+                        "every episode needs the same image sizes and cameras.json entries"
                     )
             except (FolderEpisodeError, OSError) as exc:
                 if strict:
                     raise
                 dropped.append({"folder": folder.name, "reason": str(exc)})
                 continue
-            sizes = sizes or shapes
+            first = first or layout
             kept.append(folder.name)
             yield episode
 

@@ -11,9 +11,10 @@ files holding several episodes each, an episode's video starting at its ``from_t
 Frame i of an episode is the video frame whose presentation time is nearest ``from_timestamp +
 timestamp[i]`` (lerobot's own rule) and must lie within half a frame period of it. Proprio and action
 become cage's 10-D poses through a `cage.data.sources.poses.PoseMapping` each. An episode that cannot
-be converted (a missing file, NaN, a video shorter than its rows) is dropped with its reason, printed and
-kept in ``conversion.json`` beside the manifest; what concerns the whole dataset (an unknown camera key,
-joint-space features, a mapping that does not fit) is one error naming info.json and the field.
+be converted (a missing file, NaN, a video shorter than its rows, another video size than the first
+kept episode's) is dropped with its reason, printed and kept in ``conversion.json`` beside the manifest;
+what concerns the whole dataset (an unknown camera key, joint-space features, a mapping that does not
+fit) is one error naming info.json and the field.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from cage.data.episode import CAMERA_NAME, Episode
+from cage.data.shards import camera_layout, layout_difference
 from cage.data.sources.poses import PoseMapping
 from cage.data.sources.report import write_converted, write_report
 from cage.utils import progress_bar
@@ -189,16 +191,25 @@ class LeRobotSource:
         self.kept.clear()  # in place: a caller may hold these lists while the stream runs
         self.dropped.clear()
         bar = progress_bar(total=len(selected), desc="converting lerobot episodes", unit="episode")
+        first: dict[str, dict[str, Any]] | None = None  # the first kept episode's camera layout
         try:
             for index in selected:
                 try:
                     episode = self.episode(index)
+                    layout = camera_layout(episode)
+                    difference = None if first is None else layout_difference(layout, first)
+                    if difference:  # write_shards would refuse it, naming neither episode
+                        raise LeRobotEpisodeError(
+                            f"{self.root} episode {index}: cameras differ from the first kept episode's "
+                            f"(episode {self.kept[0]}): {difference}; every episode needs the same video size"
+                        )
                 except (ValueError, OSError, _av().error.FFmpegError) as exc:
                     if strict:
                         raise
                     self.dropped.append({"episode_index": index, "reason": str(exc)})
                     bar.set_postfix(dropped=len(self.dropped))
                 else:
+                    first = first or layout
                     self.kept.append(index)
                     yield episode
                 bar.update(1)

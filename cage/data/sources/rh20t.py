@@ -21,14 +21,22 @@ robots' conventions undone as the official code does), widths metres. RH20T reco
 the action at a step is the TCP measured at the next one (the official loader's future poses), with the
 gripper command recorded there. ``timestamps.npy`` is read only when it holds plain numbers
 (``allow_pickle=False``); RH20T's pickled dict is not, so the timestamps come from the frame file names
-and the demo is flagged. Every drop has its reason, in the terminal and in ``conversion.json``.
+and the demo is flagged. RH20T's calibration files (``calib/<ts>/intrinsics.npy``, ...) are pickled dicts
+too, not read: ``depth`` is stored without the intrinsics point-cloud policies (RISE-lite) need, so they
+cannot use it (readers leave such depth out, and refuse it when asked for). A demo whose cameras
+differ from the first kept demo's (image sizes without ``resize``) is dropped. Every drop has its reason,
+in the terminal and in ``conversion.json``; a worker process that dies is an error naming its demos.
 """
 
 from __future__ import annotations
 
+import collections
 import multiprocessing
 import re
-from collections.abc import Callable, Iterator, Mapping
+import warnings
+from collections.abc import Callable, Iterable, Iterator, Mapping
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -37,6 +45,7 @@ import numpy as np
 from PIL import Image
 
 from cage.data.episode import Episode
+from cage.data.shards import camera_layout, layout_difference
 from cage.data.sources.files import IMAGE_SUFFIXES, read_json_object, read_rgb_frames
 from cage.data.sources.poses import rotation_matrices
 from cage.data.sources.report import write_converted, write_report
@@ -121,7 +130,9 @@ def convert_rh20t(
         out: output folder of the shard set.
         cameras: ``fixed=SERIAL,in_hand=SERIAL`` (``cam_`` prefix optional) instead of the cfg's tables.
         tolerance_ms: how far in time an in-hand frame may be from the fixed frame it joins.
-        depth: also convert the fixed camera's depth (millimetres).
+        depth: also convert the fixed camera's depth (millimetres), stored without intrinsics: RH20T's
+            calibration files are pickles, which are not read, so point-cloud policies (RISE-lite) cannot
+            use it; readers skip it by default.
         resize: the frames' shorter side after conversion (default: as recorded).
         fps: the manifest's frame rate (RH20T records about 10 Hz per camera).
         workers: demos read in parallel processes.
@@ -153,28 +164,38 @@ def convert_rh20t(
         raise ValueError(f"need tolerance_ms > 0 and workers >= 1, got {tolerance_ms=} {workers=}")
     kept: list[dict[str, Any]] = []
     dropped: list[dict[str, str]] = []
+    if depth:
+        warnings.warn(
+            "rh20t: the depth is stored without intrinsics (RH20T's calibration files are pickles, which are "
+            "not read), so point-cloud policies (RISE-lite) cannot use it",
+            stacklevel=2,
+        )
     jobs = [(demo, roles, tolerance_ms, depth, resize) for demo in demos]
 
     def episodes() -> Iterator[Episode]:
-        pool = multiprocessing.get_context("spawn").Pool(workers) if workers > 1 else None
-        results = pool.imap(_convert_one, jobs) if pool else map(_convert_one, jobs)
-        try:
-            for demo, (episode, reason) in zip(
-                demos,
-                progress_bar(results, total=len(demos), desc="converting rh20t demos", unit="demo"),
-                strict=True,
-            ):
-                if episode is None:
-                    if strict:
-                        raise RH20TDemoError(reason)
-                    dropped.append({"demo": demo.name, "reason": reason})
-                    continue
-                kept.append({"index": len(kept), "demo": demo.name, **episode.metadata["conversion"]})
-                yield episode
-        finally:
-            if pool is not None:
-                pool.terminate()
-                pool.join()
+        names = [demo.name for demo in demos]
+        results = _in_workers(_convert_one, jobs, names, workers) if workers > 1 else map(_convert_one, jobs)
+        first: dict[str, dict[str, Any]] | None = None  # the first kept demo's camera layout
+        for demo, (episode, reason) in zip(
+            demos,
+            progress_bar(results, total=len(demos), desc="converting rh20t demos", unit="demo"),
+            strict=True,
+        ):
+            if episode is not None:
+                layout = camera_layout(episode)
+                difference = None if first is None else layout_difference(layout, first)
+                if difference:  # write_shards would refuse it, naming neither demo
+                    first_demo, episode = kept[0]["demo"], None
+                    reason = f"{demo}: cameras differ from the first kept demo's ({first_demo}): {difference}"
+                    reason += "; every demo needs the same (--resize: one shorter side for all)"
+            if episode is None:
+                if strict:
+                    raise RH20TDemoError(reason)
+                dropped.append({"demo": demo.name, "reason": reason})
+                continue
+            first = first or layout
+            kept.append({"index": len(kept), "demo": demo.name, **episode.metadata["conversion"]})
+            yield episode
 
     manifest = write_converted(
         episodes(), out, fps, episodes_per_shard, overwrite, kept, dropped, "demo", root_path
@@ -297,6 +318,36 @@ def _convert_one(job: tuple) -> tuple[Episode | None, str | None]:
         return read_demo(*job), None
     except (RH20TDemoError, OSError) as exc:
         return None, str(exc)
+
+
+def _in_workers(function: Callable, jobs: Iterable, names: list[str], workers: int) -> Iterator:
+    """``function(job)`` for each job, in order, from ``workers`` spawned processes, one job each at a time
+    (a full-resolution demo takes several GB). A worker that dies (the out-of-memory killer's SIGKILL) is
+    one `ChildProcessError` naming the demos it may have held: `multiprocessing.Pool` would wait forever."""
+    pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
+    pending: collections.deque = collections.deque()  # (name, future), in job order
+    try:
+        for name, job in zip(names, jobs, strict=True):
+            pending.append((name, pool.submit(function, job)))
+            if len(pending) == workers:
+                yield _next_result(pending)
+        while pending:
+            yield _next_result(pending)
+    finally:  # nothing new starts; demos still in flight (an error, or strict) finish and their workers exit
+        pool.shutdown(wait=False, cancel_futures=True)
+
+
+def _next_result(pending: collections.deque) -> Any:
+    name, future = pending.popleft()
+    try:
+        return future.result()
+    except BrokenProcessPool as exc:  # every job in flight then fails: the dead worker held one of them
+        others = [n for n, f in pending if isinstance(f.exception(), BrokenProcessPool)]
+        held = f"it{' or ' + ', '.join(others) if others else ''}"
+        raise ChildProcessError(
+            f"demo {name}: a worker process died converting {held} (killed, most likely out of memory: a "
+            "full-resolution demo takes several GB); try fewer --workers (or --resize)"
+        ) from exc
 
 
 def _timestamps(folder: Path) -> tuple[np.ndarray, bool]:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import re
 import subprocess
@@ -242,8 +243,9 @@ def register_policy(
 
     The version gets the alias ``last``, and ``best`` too when its ``score`` (the value of ``monitor``)
     beats that of the version holding ``best``: lower for ``mode="min"``, higher for "max". A version
-    without a score never takes ``best`` from one with; one selected by another monitor than the holder's
-    takes it (the newer criterion wins).
+    without a finite score (none, or the NaN of a diverged run) never takes ``best`` from one with, and any
+    finite score beats it; one selected by another monitor than the holder's takes it (the newer
+    criterion wins).
     """
     from mlflow.exceptions import MlflowException
 
@@ -265,7 +267,8 @@ def register_policy(
         best = client.get_model_version_by_alias(name, BEST_ALIAS).tags
     except MlflowException:
         best = None
-    if best is None or (score is not None and _beats(float(score), monitor, mode, best)):
+    finite = score is not None and math.isfinite(float(score))
+    if best is None or (finite and _beats(float(score), monitor, mode, best)):
         client.set_registered_model_alias(name, BEST_ALIAS, version)
     return str(version)
 
@@ -276,6 +279,8 @@ def _beats(score: float, monitor: str, mode: str, best: dict[str, str]) -> bool:
     if best.get(MONITOR_TAG, "val/loss") != monitor or held is None:
         return True
     held = float(held)
+    if not math.isfinite(held):
+        return True
     return score < held if mode == "min" else score > held
 
 

@@ -66,6 +66,19 @@ def test_a_schedule_the_policy_chunks_cannot_cover_is_refused_before_the_session
     assert not (tmp_path / "out").exists()
 
 
+def test_a_level_the_levels_file_lacks_is_one_error_listing_its_levels(
+    policy_folder, tmp_path, capsys
+) -> None:
+    with pytest.raises(
+        ValueError, match=r"unknown level\(s\) \['L9'\] in levels 'default'; it defines \['L0', "
+    ):
+        SimRig("transport", "L9", image_size=32)
+    code = main(["deploy", "--policy", str(policy_folder), "--level", "L9", "--out", str(tmp_path / "out")])
+    error = capsys.readouterr().err
+    assert code == 2 and "unknown level(s) ['L9'] in levels 'default'; it defines ['L0', 'L1_bg'" in error
+    assert not (tmp_path / "out").exists()
+
+
 def test_an_inference_process_that_dies_while_loading_is_reported_at_once(tmp_path) -> None:
     """Killed or out of memory before a word: the start-up wait ends then, not at its timeout."""
     import multiprocessing

@@ -73,8 +73,23 @@ def test_a_final_policy_newer_than_the_kept_checkpoints_ends_the_curve(run: Path
     final = export_checkpoint(run / "checkpoints" / "last.ckpt", out=run / "policy")
     try:  # as if max_time had cut the run after its last kept epoch
         (final / "training.json").write_text(tracking.training_state_text(7, 3, "average", None))
-        curve = learning_curve(run, "transport", trials=1, out=tmp_path / "c", max_steps=2, track=False)
+        curve = learning_curve(run, "transport", trials=1, out=tmp_path / "c", max_steps=2)
         assert [p["global_step"] for p in curve["points"]] == [1, 2, 7]
         assert curve["points"][-1]["checkpoint"] == str(final)
+        # Logged on the run at the kept checkpoints' steps only: step 7's metrics and report are the
+        # final evaluation's, and a 6-trial curve point must not replace them.
+        reference = tracking.read_run_reference(run / "policy-step1")
+        history = reference.client().get_metric_history(reference.run_id, "eval/transport/L0/reach")
+        assert {m.step for m in history} == {1, 2}  # (the CLI test's curve logged there too)
     finally:
         shutil.rmtree(final)  # the run fixture is shared
+
+
+def test_a_curve_is_replaced_whole_or_refused_before_any_rollout(run: Path, tmp_path: Path) -> None:
+    out = tmp_path / "c"
+    learning_curve(run, "transport", trials=1, out=out, max_steps=2, track=False)
+    (out / "curve.json").unlink()  # as if cut off before its end: the points' reports remain
+    with pytest.raises(FileExistsError, match=r"step-1 already holds a curve's point"):
+        learning_curve(run, "transport", trials=1, out=out, max_steps=2, track=False)
+    curve = learning_curve(run, "transport", trials=1, out=out, max_steps=2, track=False, overwrite=True)
+    assert [p["global_step"] for p in curve["points"]] == [1, 2]

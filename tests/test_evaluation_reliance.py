@@ -67,7 +67,7 @@ def test_cage_reliance_on_shards_writes_its_json(synthetic_shards: Path, tmp_pat
     tiny_cage().save_pretrained(folder)
     with pytest.raises(ValueError, match="at least two episodes"):  # 10 % of 5 episodes: 1 held out
         policy_reliance(folder, str(synthetic_shards), windows=8)
-    out = tmp_path / "reliance.json"
+    out = tmp_path / "reports" / "reliance.json"  # a folder that does not exist yet
     argv = ["reliance", "--ckpt", str(folder), "--shards", str(synthetic_shards), "--split", "train"]
     assert main([*argv, "--windows", "16", "--out", str(out)]) == 0
     result = json.loads(out.read_text())

@@ -10,7 +10,7 @@ from types import SimpleNamespace
 import pytest
 
 from cage.cli import main
-from cage.evaluation.positions import positions_document
+from cage.evaluation.positions import positions_document, to_json
 from cage.evaluation.robot import SCORES_NAME, score_trials
 from cage.sim import task_spec
 from tests.test_policy_cage import tiny_cage
@@ -97,3 +97,70 @@ def test_the_cli_scores_a_policy_folder(tmp_path, monkeypatch, capsys) -> None:
     assert results["policy"]["name"] == "policy" and results["policy"]["class"] == "cage.policies.cage.CAGE"
     assert results["levels"]["L0"]["successes"] == {"grasp": 1, "chop": 0, "place": 0}
     assert "grasp" in capsys.readouterr().out
+
+
+def test_a_session_of_another_policy_or_positions_is_refused_before_a_prompt(tmp_path) -> None:
+    """scores.json records the policy and the positions file of its trials: resuming with another one would
+    score its trials into this report (and its MLflow run)."""
+    positions = tmp_path / "positions.json"
+    positions.write_text(to_json(positions_document(task_spec("transport"), 2, 500)))
+    policy_a, policy_b = (
+        {"name": "policy", "folder": "/runs/a/policy"},
+        {"name": "policy", "folder": "/runs/b/policy"},
+    )
+
+    def score(out, info, answers="", where=positions):
+        return score_trials(STAND_IN, "transport", "L0", str(out), 2, str(where), policy_info=info,
+                            stdin=io.StringIO(answers), stdout=io.StringIO())  # fmt: skip
+
+    done, partial = tmp_path / "done", tmp_path / "partial"
+    score(done, policy_a, "3\n3\n")
+    with pytest.raises(EOFError):
+        score(partial, policy_a, "1\n")
+    kept = {f: f.read_bytes() for f in (*done.iterdir(), *partial.iterdir())}
+    for out, trials in ((done, 2), (partial, 1)):
+        with pytest.raises(ValueError) as refused:
+            score(out, policy_b, "0\n0\n")
+        assert str(refused.value).startswith(
+            f"{out / SCORES_NAME}: field 'policy.folder' is '/runs/a/policy', this session's is "
+            f"'/runs/b/policy': its {trials} trials were scored with another policy; score into another --out"
+        )
+    moved = tmp_path / "moved.json"
+    moved.write_bytes(positions.read_bytes())
+    with pytest.raises(ValueError, match=r"field 'positions_file' is '.*positions.json', this session's is "):
+        score(partial, policy_a, "3\n", where=moved)
+    # Drawn again into the same file: the workspace of the next trials is set up by other layouts.
+    positions.write_text(to_json(positions_document(task_spec("transport"), 2, 7)))
+    with pytest.raises(ValueError, match=r"field 'positions_sha256' is '[0-9a-f]{64}'.* other positions"):
+        score(partial, policy_a, "3\n")
+    assert {f: f.read_bytes() for f in (*done.iterdir(), *partial.iterdir())} == kept  # nothing replaced
+    positions.write_bytes(moved.read_bytes())
+    results = score(partial, policy_a, "2\n")  # the same session resumes
+    assert results["policy"]["folder"] == "/runs/a/policy"
+    assert results["levels"]["L0"]["successes"] == {"reach": 2, "grasp": 1, "drop": 0}
+
+
+def test_scores_written_before_they_named_their_policy_are_refused_clearly(tmp_path) -> None:
+    old = {"task": "transport", "level": "L0", "trials": 2, "trials_scored": [{"reached": 3, "counts": {}}]}
+    (tmp_path / SCORES_NAME).write_text(json.dumps(old))
+    with pytest.raises(ValueError, match=r"scores.json: field 'format_version' is missing: .* another --out"):
+        score_trials(
+            STAND_IN, "transport", "L0", str(tmp_path), 2, stdin=io.StringIO(""), stdout=io.StringIO()
+        )
+    assert json.loads((tmp_path / SCORES_NAME).read_text()) == old
+
+
+def test_the_cli_refuses_to_score_another_policy_folder_into_a_report(tmp_path, capsys) -> None:
+    for run in ("a", "b"):
+        tiny_cage().save_pretrained(tmp_path / run / "policy")
+    score = ["evaluate", "robot", "score", "--task", "chopping", "--level", "L0", "--trials", "1",
+             "--out", str(tmp_path / "out")]  # fmt: skip
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr("sys.stdin", io.StringIO("1\n0\n"))
+        assert main([*score, "--policy", str(tmp_path / "a" / "policy")]) == 0
+    report = (tmp_path / "out" / "results.json").read_bytes()
+    capsys.readouterr()
+    assert main([*score, "--policy", str(tmp_path / "b" / "policy")]) == 2
+    error = capsys.readouterr().err
+    assert f"field 'policy.folder' is '{(tmp_path / 'a' / 'policy').resolve()}', this session's is '" in error
+    assert (tmp_path / "out" / "results.json").read_bytes() == report

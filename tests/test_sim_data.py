@@ -161,6 +161,26 @@ def test_demo_positions_are_the_recorded_starts_split_like_the_data_module(
     ]
 
 
+def test_demo_positions_do_not_replace_a_positions_file_unless_asked(
+    sim_shards: Path, tmp_path: Path, capsys
+) -> None:
+    """Evaluations may have started their trials from the file: `cage evaluate robot positions`' rule."""
+    out = tmp_path / "starts.json"
+    args = ["data", "positions", "--shards", str(sim_shards), "--split", "all", "--n", "1", "--out", str(out)]
+    assert main(args) == 0
+    written = out.read_bytes()
+    capsys.readouterr()
+    assert main([*args[:-4], "--n", "2", "--out", str(out)]) == 2
+    assert (
+        "already holds evaluation positions (starts.json); pass --overwrite true" in capsys.readouterr().err
+    )
+    assert out.read_bytes() == written
+    with pytest.raises(FileExistsError):  # before the shards are read: these do not exist
+        demo_positions(str(tmp_path / "missing"), str(out))
+    assert main([*args[:-4], "--n", "2", "--out", str(out), "--overwrite", "true"]) == 0
+    assert load_positions(out)["n"] == 2
+
+
 def test_demo_positions_of_shards_without_starts_is_one_clear_error(
     synthetic_shards: Path, tmp_path: Path
 ) -> None:

@@ -161,6 +161,7 @@ ENTRY = "a:\n  task: transport\n  method: cage\n  configs: []\n"
             "",
             "ensemble_k_per_step': expected one number",
         ),
+        (ENTRY + "  evaluation: {trials: 0}\n", "", "field 'evaluation.trials': expected an integer >= 1"),
     ],
 )
 def test_bad_registry_entries_are_one_clear_error(
@@ -221,6 +222,9 @@ def test_the_cpu_preset_trains_make_demos_cage_and_keeps_each_ablations_box(
         ("  experiment_configs: {a: [missing.yaml]}\n", "configs.a': config 'missing.yaml' not found"),
         ("  evaluation: {inference_interval: 0}\n", "inference_interval': expected an integer >= 1"),
         ("  evaluation: {inference_interval: 2.5}\n", "inference_interval': expected an integer >= 1"),
+        ("  evaluation: {trials: 0}\n", "'evaluation.trials': expected an integer >= 1, got 0"),
+        ("  evaluation: {max_steps: -5}\n", "'evaluation.max_steps': expected an integer >= 1, got -5"),
+        ("  data: {episodes: 2.5}\n", "'data.episodes': expected an integer >= 1, got 2.5"),
     ],
 )  # fmt: skip
 def test_bad_preset_entries_are_one_clear_error(tmp_path: Path, preset: str, message: str) -> None:
@@ -228,6 +232,24 @@ def test_bad_preset_entries_are_one_clear_error(tmp_path: Path, preset: str, mes
     with pytest.raises(RegistryError) as error:
         load_registry(folder)
     assert message in str(error.value) and str(folder / "presets.yaml") in str(error.value)
+
+
+@pytest.mark.parametrize(
+    ("study", "message"),
+    [
+        ("levels: [L0, LO]", r"'levels': \['LO'\] not in the levels 'default' of experiment 'transport/tiny"),
+        ("levels: [L0]\n  stages: [reach, drpo]", r"'stages': \['drpo'\] are not stages of task 'transport'"),
+    ],
+)  # fmt: skip
+def test_a_study_naming_a_level_or_stage_its_members_lack_fails_before_any_data_or_training(
+    tmp_path: Path, study: str, message: str
+) -> None:
+    folder = tiny_registry(tmp_path, SMOKE_ARGS)
+    (folder / "studies.yaml").write_text(f"tiny:\n  experiments: [transport/tiny]\n  {study}\n")
+    with pytest.raises(StudyError, match=message):
+        run_study("tiny", "smoke", registry=folder, out=tmp_path / "out", data_root=tmp_path / "data",
+                  tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")  # fmt: skip
+    assert not (tmp_path / "data").exists() and not (tmp_path / "out").exists()
 
 
 def test_experiment_configs_compose_last_and_shape_the_fingerprint(tmp_path: Path) -> None:

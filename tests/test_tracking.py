@@ -96,7 +96,9 @@ def test_best_alias_follows_the_best_score_of_its_monitor(tmp_path: Path) -> Non
     (tmp_path / "policy" / "config.json").write_text("{}")
     best = []
     registrations = [
+        dict(score=float("nan")),  # a diverged run: best only while no version has a finite score
         dict(score=0.5),
+        dict(score=float("nan")),
         dict(score=0.7),
         dict(score=0.3),
         dict(score=None),
@@ -111,7 +113,7 @@ def test_best_alias_follows_the_best_score_of_its_monitor(tmp_path: Path) -> Non
         version = tracking.register_policy(tracking.RunReference(uri, run_id), "m", **kwargs)
         best.append(str(client.get_model_version_by_alias("m", tracking.BEST_ALIAS).version))
         assert str(client.get_model_version_by_alias("m", tracking.LAST_ALIAS).version) == version
-    assert best == ["1", "1", "3", "3", "5", "6", "6"]
+    assert best == ["1", "2", "2", "2", "5", "5", "7", "8", "8"]
     with pytest.raises(ValueError, match="mode must be 'min' or 'max'"):
         tracking.register_policy(tracking.RunReference(uri, run_id), "m", score=1.0, mode="maximum")
 

@@ -104,7 +104,12 @@ def robot_main(argv: list[str]) -> int:
     options = parser.parse_args(argv[1:]).as_dict()
     policy, track, uri = options.pop("policy"), options.pop("track"), options.pop("tracking_uri")
     with tracking.resolve_policy(policy, uri) as (folder, run):
-        info = {"name": Path(folder).name, "folder": str(Path(folder).resolve())}
+        # What scores.json checks a resumed session by: a downloaded folder is temporary, its URI names it,
+        # and the run tells the policies an alias (models:/...@best) pointed at apart.
+        downloaded = policy.startswith(("runs:/", "models:/"))
+        info = {"name": Path(folder).name, "folder": policy if downloaded else str(Path(folder).resolve())}
+        if run is not None:
+            info["run_id"] = run.run_id
         state = tracking.read_training_state(folder) if track and run is not None else None
         results = score_trials(policy_on_meta(Path(folder)), policy_info=info, **options)
     print(format_table(results))

@@ -110,10 +110,13 @@ class SimRig:
         init: dict | None = None,
         jpeg_quality: int | None = None,
     ) -> None:
+        from cage.evaluation.closed_loop import select_levels
         from cage.evaluation.recorded import RecordedFrames
         from cage.sim import TabletopEnv, load_levels
 
-        env = TabletopEnv(task=task, level=load_levels("default")[level], image_size=image_size, seed=seed)
+        # A level the file lacks is one error listing those it defines, as `cage evaluate --level_names`.
+        scene = select_levels(load_levels("default"), [level], source="default")[level]
+        env = TabletopEnv(task=task, level=scene, image_size=image_size, seed=seed)
         self.env = env if jpeg_quality is None else RecordedFrames(env, jpeg_quality)
         self.obs = self.env.reset(init)
         self.robot, self.gripper = _SimArm(self), _SimGripper(self)

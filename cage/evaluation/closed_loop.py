@@ -147,7 +147,7 @@ def evaluate_policy(
     setup = _SimSetup.make(task, levels, level_names, trials, None, max_steps, inference_interval,
                            ensemble_horizon, ensemble_k)  # fmt: skip
     was_training, own_precision = policy.training, policy.inference_precision
-    switch = precision is not None and precision != own_precision  # else its bf16 copies stay as they are
+    switch = precision is not None and precision != own_precision  # else its bf16 setting stays as it is
     policy.eval()
     try:
         if switch:

@@ -11,7 +11,9 @@ and seeds. It writes into ``out``:
 - ``step-<N>/``: each checkpoint's evaluation report.
 
 When the run was tracked, each evaluation is logged on it at its step (``eval/<task>/<level>/<stage>``
-charts as a curve in ``mlflow ui``) and the figure goes to its artifacts under ``curve/``.
+charts as a curve in ``mlflow ui``) and the figure goes to its artifacts under ``curve/``; the point at
+the final policy's step is not, as that step's metrics and report are the final evaluation's
+(``cage evaluate``).
 """
 
 from __future__ import annotations
@@ -82,7 +84,8 @@ def learning_curve(
         ensemble_horizon: leading steps of each chunk in the temporal ensemble, as `evaluate`'s.
         track: log each evaluation and the figure on the run (when it was tracked).
         precision: "32-true" or "bf16-mixed", as `evaluate`'s.
-        overwrite: replace the curve already in ``out`` (checked before anything runs).
+        overwrite: replace the curve already in ``out``, its points' reports too (checked before anything
+            runs).
 
     Returns:
         The ``curve.json`` document.
@@ -94,24 +97,33 @@ def learning_curve(
     checkpoints = kept_checkpoints(run)
     out = Path(out) if out is not None else Path(run) / "curve"
     refuse_to_replace(out / "curve.json", overwrite, "a learning curve")
-    points, reference = [], None
+    points = []
     folders = []  # (policy folder, where it came from, its training.json)
     for ckpt in checkpoints:
         folder = export_checkpoint(ckpt)
         folders.append((folder, str(ckpt), tracking.read_training_state(folder)))
     final = Path(run) / FINAL_POLICY
     last_kept = max(state["global_step"] for _, _, state in folders)
-    if (state := tracking.read_training_state(final)) is not None and state["global_step"] > last_kept:
-        folders.append((final, str(final), state))  # a run cut by max_time ends after its last kept epoch
-    for folder, source, state in folders:
+    final_state = tracking.read_training_state(final)
+    final_step = None if final_state is None else final_state["global_step"]
+    if final_state is not None and final_step > last_kept:  # a run cut by max_time: after its last kept epoch
+        folders.append((final, str(final), final_state))
+    for _, _, state in folders:  # before anything runs: a curve is replaced whole or not at all
+        refuse_to_replace(out / f"step-{state['global_step']}" / "results.json", overwrite, "a curve's point")
+    references = [tracking.read_run_reference(folder) if track else None for folder, _, _ in folders]
+    for uri in {r.tracking_uri for r in references if r is not None}:
+        tracking.check_tracking_uri(uri)
+    for (folder, source, state), reference in zip(folders, references, strict=True):
         step = state["global_step"]
         results = evaluate(
             folder, task, levels=levels, level_names=[level], trials=trials,
             out=out / f"step-{step}", seed=seed, video=False, device=device, max_steps=max_steps,
             inference_interval=inference_interval, ensemble_horizon=ensemble_horizon, precision=precision,
+            overwrite=overwrite,
         )  # fmt: skip
-        reference = tracking.read_run_reference(folder) if track else None
-        if reference is not None:
+        # The final policy's step belongs to its own evaluation (`cage evaluate`, more trials, every level):
+        # a curve point logged there would replace the run's metrics at that step, or its report.
+        if reference is not None and step != final_step:
             tracking.log_evaluation(reference, results, out / f"step-{step}", state)
         points.append(
             {
@@ -137,6 +149,7 @@ def learning_curve(
     out.mkdir(parents=True, exist_ok=True)
     write_atomic(out / "curve.json", json.dumps(document, indent=2).encode())
     write_atomic(out / "curve.png", plot_curve(document))
+    reference = references[-1]  # every folder's is the run's
     if reference is not None:
         reference.client().log_artifact(reference.run_id, str(out / "curve.png"), artifact_path="curve")
         reference.client().log_artifact(reference.run_id, str(out / "curve.json"), artifact_path="curve")

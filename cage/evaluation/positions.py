@@ -244,6 +244,7 @@ def demo_positions(
     n: int | None = None,
     val_episodes: float | int = 0.1,
     seed: int = 42,
+    overwrite: bool = False,
 ) -> str:
     """Write the initial layouts of recorded simulator demonstrations as a positions file.
 
@@ -258,6 +259,7 @@ def demo_positions(
         n: layouts to keep, in episode order (default: all of the split).
         val_episodes: the data module's ``val_episodes``, to reproduce its split.
         seed: the data module's ``seed``, to reproduce its split.
+        overwrite: replace the file ``out`` already holds (evaluations may have started their trials there).
 
     Returns:
         The path written.
@@ -266,10 +268,11 @@ def demo_positions(
     from cage.data.manifest import resolve_shards
     from cage.data.shards import iter_episodes
     from cage.sim import task_spec
-    from cage.utils import write_atomic
+    from cage.utils import refuse_to_replace, write_atomic
 
     if n is not None and n < 1:
         raise ValueError(f"need n >= 1 layouts, got {n=}")
+    refuse_to_replace(Path(out), overwrite, "evaluation positions")
     shard_set = resolve_shards(shards)
     train, val = split_episodes([e["index"] for e in shard_set.episodes], val_episodes, seed)
     chosen = {"train": train, "val": val, "all": sorted(train + val)}[split][:n]

@@ -57,6 +57,7 @@ def policy_reliance(
     """
     if out is not None:
         refuse_to_replace(Path(out), overwrite, "an input-reliance result")
+        Path(out).parent.mkdir(parents=True, exist_ok=True)  # now: the result comes after minutes of work
     policy = DiffusionPolicy.from_pretrained(policy_folder)
     bounds = policy.action_codec.bounds()  # the policy's normalization, whatever these shards span
     data = DemoDataModule(

@@ -10,11 +10,14 @@ simulated results read, compare and log to MLflow the same way.
   (``positions.png``) to place the objects by.
 - `score_trials`: the prompts. Stages are entered as the number reached in order (a later stage cannot
   count after an earlier one failed); counts are checked against their range. Every answer is saved at
-  once (``scores.json``), so an interrupted session resumes at the next trial with nothing lost.
+  once (``scores.json``), so an interrupted session resumes at the next trial with nothing lost; the file
+  records the policy and the positions file its trials belong to, and a session of another one is
+  refused rather than mixed in.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import sys
@@ -32,6 +35,12 @@ from cage.evaluation.rollout import RolloutConfig
 from cage.utils import refuse_to_replace, write_atomic
 
 SCORES_NAME = "scores.json"
+# 1: scores.json records the policy and the positions file of its trials. Files without the field predate
+# that and cannot be checked: they are refused, not resumed.
+SCORES_FORMAT = 1
+# The entries of the report's ``policy`` that tell one policy from another (`cage evaluate robot score`
+# gives the folder, or the URI of a downloaded one, and the MLflow run that trained it).
+POLICY_IDENTITY = ("name", "folder", "run_id")
 
 
 @dataclass(frozen=True)
@@ -117,15 +126,21 @@ def score_trials(
         task: ``transport``, ``dumping`` or ``chopping``.
         level: the level's name (L0, L1_bg, L1_obj, L1_cam, L2 ...), recorded as the report's level.
         out: the report folder; ``scores.json`` there holds the answers so far, and a session started
-            again on the same folder resumes after them.
+            again on the same folder resumes after them (the same task, level, trials, policy and
+            positions file only).
         trials: number of trials.
         positions: the positions file the workspace was set up by (`robot_positions`), shown at each
             prompt and kept in the report.
-        policy_info: extra entries for the report's ``policy`` (its name and folder).
+        policy_info: extra entries for the report's ``policy`` (its name, folder and run id; see
+            POLICY_IDENTITY).
         stdin: where answers come from (default: the terminal). stdout: where prompts go.
 
     Returns:
         The ``results.json`` document, once every trial is scored.
+
+    Raises:
+        ValueError: ``out`` holds the scores of another session (task, level, trials, policy or positions
+            file), before any prompt.
     """
     stdin, stdout = stdin or sys.stdin, stdout or sys.stdout
     spec = ROBOT_TASKS.get(task)
@@ -137,9 +152,19 @@ def score_trials(
         # Checked against its own objects: a task without a simulator layout (Chopping) has its own file.
         layout = SimpleNamespace(name=task, objects=tuple(layouts.get("regions") or ()))
         check_positions(layouts, layout, trials, where=str(positions))
+    session = {
+        "format_version": SCORES_FORMAT,
+        "task": task,
+        "level": level,
+        "trials": trials,
+        "policy": _policy_identity(policy, policy_info),
+        # The path and the content: positions drawn again into the same file are other trials.
+        "positions_file": None if positions is None else str(Path(positions).resolve()),
+        "positions_sha256": None if positions is None else _sha256(Path(positions)),
+    }
     folder = Path(out)
     folder.mkdir(parents=True, exist_ok=True)
-    saved = _load_scores(folder / SCORES_NAME, task, level, trials)
+    saved = _load_scores(folder / SCORES_NAME, session)
     if saved["trials_scored"]:
         print(f"resuming: {len(saved['trials_scored'])} of {trials} trials already scored", file=stdout)
     while len(saved["trials_scored"]) < trials:
@@ -200,16 +225,60 @@ def _ask_int(stdin: TextIO, stdout: TextIO, what: str, low: int, high: int) -> i
         print(f"  '{text}' is not a whole number from {low} to {high}", file=stdout)
 
 
-def _load_scores(path: Path, task: str, level: str, trials: int) -> dict[str, Any]:
+def _policy_identity(policy: Any, policy_info: Mapping[str, Any] | None) -> dict[str, Any]:
+    """The POLICY_IDENTITY entries of the report's ``policy`` (`build_results` names it the same way)."""
+    entry = {"name": type(policy).__name__, **(policy_info or {})}
+    return {key: entry[key] for key in POLICY_IDENTITY if key in entry}
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _load_scores(path: Path, session: Mapping[str, Any]) -> dict[str, Any]:
+    """The answers ``path`` holds, checked to be of this ``session``; none when there is no file."""
     if not path.is_file():
-        return {"task": task, "level": level, "trials": trials, "trials_scored": []}
+        return {**session, "trials_scored": []}
     try:
         saved = json.loads(path.read_text())
     except json.JSONDecodeError as exc:
         raise ValueError(f"{path}: not JSON ({exc}); move it away to start the level again") from exc
+    if not isinstance(saved, dict) or not isinstance(saved.get("trials_scored"), list):
+        raise ValueError(
+            f"{path}: not a scores file (no 'trials_scored'); move it away to start the level again"
+        )
+    again = f"score into another --out, or move {path} away to score the level again"
+    version = saved.get("format_version")
+    if version != SCORES_FORMAT:
+        why = (
+            "is missing: the file predates the record of the policy and positions file its trials were "
+            "scored with, so resuming could mix two policies' trials"
+            if version is None
+            else f"is {version!r}, this cage reads {SCORES_FORMAT}"
+        )
+        raise ValueError(f"{path}: field 'format_version' {why}; {again}")
+    task, level, trials = session["task"], session["level"], session["trials"]
     if (saved.get("task"), saved.get("level"), saved.get("trials")) != (task, level, trials):
         raise ValueError(
             f"{path} holds scores of {saved.get('task')} {saved.get('level')} with {saved.get('trials')} "
             f"trials, not {task} {level} with {trials}: use another --out for this level"
         )
+    identity = [(f"policy.{key}", "another policy") for key in POLICY_IDENTITY] + [
+        ("positions_file", "another positions file"),
+        ("positions_sha256", "other positions (the file was written again since)"),
+    ]
+    for name, other in identity:
+        old, new = _field(saved, name), _field(session, name)
+        if old != new:
+            raise ValueError(
+                f"{path}: field {name!r} is {old!r}, this session's is {new!r}: its "
+                f"{len(saved['trials_scored'])} trials were scored with {other}; {again}"
+            )
     return saved
+
+
+def _field(document: Mapping[str, Any], name: str) -> Any:
+    """``document``'s value at a dotted ``name`` (``policy.folder``); None where it has none."""
+    for key in name.split("."):
+        document = document.get(key) if isinstance(document, Mapping) else None
+    return document

@@ -281,6 +281,15 @@ def _fields(fields: Mapping[str, Any], where: str, required: set[str], optional:
         raise RegistryError(f"{where}: missing field(s) {sorted(missing)}")
 
 
+def _positive_int(value: Any, where: str, optional: bool = False) -> Any:
+    """``value`` when it is an integer >= 1 (or None, when ``optional``); else a `RegistryError`."""
+    if value is None and optional:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise RegistryError(f"{where}: expected an integer >= 1, got {value!r}")
+    return value
+
+
 def _config_paths(paths: Any, where: str, project: Path) -> tuple[Path, ...]:
     if not isinstance(paths, list):
         raise RegistryError(f"{where}: expected a list of config files, got {paths!r}")
@@ -318,7 +327,7 @@ def _experiment(name: str, fields: dict[str, Any], path: Path, project: Path) ->
         configs=_config_paths(fields["configs"], f"{where}, field 'configs'", project),
         label=str(fields.get("label", name)),
         levels=str(evaluation.get("levels", "default")),
-        trials=int(evaluation.get("trials", 15)),
+        trials=_positive_int(evaluation.get("trials", 15), f"{where}, field 'evaluation.trials'"),
         ensemble=ensemble,
     )
 
@@ -350,11 +359,9 @@ def _preset(
         set(),
         {"trials", "max_steps", "video", "inference_interval"},
     )
-    interval = evaluation.get("inference_interval")
-    if interval is not None and (isinstance(interval, bool) or not isinstance(interval, int) or interval < 1):
-        raise RegistryError(
-            f"{where}, field 'evaluation.inference_interval': expected an integer >= 1, got {interval!r}"
-        )
+    interval = _positive_int(
+        evaluation.get("inference_interval"), f"{where}, field 'evaluation.inference_interval'", optional=True
+    )
     return Preset(
         name=name,
         description=str(fields.get("description", "")),
@@ -368,10 +375,12 @@ def _preset(
             for e, p in per_experiment.items()
         },
         args=tuple(str(a) for a in fields.get("args") or ()),
-        episodes=int(data.get("episodes", 50)),
-        image_size=int(data.get("image_size", 224)),
-        trials=evaluation.get("trials"),
-        max_steps=evaluation.get("max_steps"),
+        episodes=_positive_int(data.get("episodes", 50), f"{where}, field 'data.episodes'"),
+        image_size=_positive_int(data.get("image_size", 224), f"{where}, field 'data.image_size'"),
+        trials=_positive_int(evaluation.get("trials"), f"{where}, field 'evaluation.trials'", optional=True),
+        max_steps=_positive_int(
+            evaluation.get("max_steps"), f"{where}, field 'evaluation.max_steps'", optional=True
+        ),
         video=bool(evaluation.get("video", True)),
         inference_interval=interval,
     )

@@ -30,7 +30,15 @@ from pathlib import Path
 
 from cage import tracking
 from cage.constants import SIMULATOR_REVISION
-from cage.study.registry import Member, Preset, Registry, Study, load_registry
+from cage.study.registry import (
+    EXPERIMENTS_FILE,
+    STUDIES_FILE,
+    Member,
+    Preset,
+    Registry,
+    Study,
+    load_registry,
+)
 from cage.utils import safe_file_name
 
 ROLE, STUDY, PRESET, MEMBER, STATUS, FINGERPRINT, SEED = (
@@ -158,6 +166,7 @@ def run_study(
     reg = load_registry(registry)
     study, chosen = reg.study(name), reg.preset(preset)
     selected = [reg.member(e, chosen, study.levels) for e in _selected(study, members)]
+    check_evaluation_protocol(reg, study, selected)
     if seeds is not None and (
         not seeds or len(set(seeds)) != len(seeds) or not all(type(s) is int for s in seeds)
     ):
@@ -238,6 +247,33 @@ def run_study(
         raise
     _end_share(client, experiment_id, parent_id, study, failed=False)
     return outcomes
+
+
+def check_evaluation_protocol(reg: Registry, study: Study, members: list[Member]) -> None:
+    """The levels and stages a study shows exist for each of ``members``: a typo fails before anything
+    trains, not at the first member's evaluation."""
+    from cage.sim import load_levels, task_spec
+
+    where = f"{reg.root / STUDIES_FILE}: study {study.name!r}"
+    for member in members:
+        exp = member.experiment
+        try:
+            defined = load_levels(exp.levels)
+        except ValueError as exc:
+            raise StudyError(f"{reg.root / EXPERIMENTS_FILE}: experiment {exp.name!r}: {exc}") from None
+        missing = [level for level in study.levels if level not in defined]
+        if missing:
+            raise StudyError(
+                f"{where}, field 'levels': {missing} not in the levels {exp.levels!r} of experiment "
+                f"{exp.name!r}; they define {list(defined)}"
+            )
+        stages = task_spec(exp.task).stages
+        unknown = [stage for stage in study.stages or () if stage not in stages]
+        if unknown:
+            raise StudyError(
+                f"{where}, field 'stages': {unknown} are not stages of task {exp.task!r} (experiment "
+                f"{exp.name!r}); its stages are {list(stages)}"
+            )
 
 
 def _end_share(client, experiment_id: str, parent_id: str, study: Study, failed: bool) -> None:

@@ -212,6 +212,41 @@ def test_weight_decay_goes_to_weight_matrices_by_module_type_not_by_name() -> No
     assert len(decay) == sum(p.requires_grad for p in policy.parameters())  # every trainable one, once
 
 
+def test_weight_decay_rule_all_decays_every_trainable_parameter_as_the_official_code() -> None:
+    """The rule "all" groups as the official `get_optim_groups` (the encoder and the rest, both decayed);
+    "matrices" (the default) decays a part of them, never the biases or the latents."""
+    from types import SimpleNamespace
+
+    decayed = {}
+    for rule in ("matrices", "all"):
+        policy = tiny_cage(weight_decay=0.05, weight_decay_rule=rule, encoder_lr_ratio=0.1)
+        policy._trainer = SimpleNamespace(estimated_stepping_batches=10, precision="32-true")
+        groups = policy.configure_optimizers()["optimizer"].param_groups
+        names = {id(p): n for n, p in policy.named_parameters()}
+        decayed[rule] = {names[id(p)] for g in groups if g["weight_decay"] == 0.05 for p in g["params"]}
+        trainable = {n for n, p in policy.named_parameters() if p.requires_grad}
+        assert {names[id(p)] for g in groups for p in g["params"]} == trainable
+        encoder = {f"encoder.{n}" for n, p in policy.encoder.named_parameters() if p.requires_grad}
+        slow = {names[id(p)] for g in groups if g["initial_lr"] == pytest.approx(1e-5) for p in g["params"]}
+        assert slow == encoder  # at lr * encoder_lr_ratio
+    assert len(groups) == 2 and decayed["all"] == trainable
+    assert decayed["matrices"] < trainable
+    assert not {"perceiver.latents", "noise_predictor.conv_in.bias"} & decayed["matrices"]
+    with pytest.raises(ValueError, match="weight_decay_rule must be one of"):
+        tiny_cage(weight_decay_rule="everything")
+
+
+def test_weight_decay_rule_round_trips_through_the_policy_folder(tmp_path: Path) -> None:
+    policy = tiny_cage(weight_decay_rule="all")
+    assert policy.hparams["weight_decay_rule"] == "all"
+    folder = policy.save_pretrained(tmp_path / "policy")
+    assert DiffusionPolicy.from_pretrained(folder, inference=False).weight_decay_rule == "all"
+    config = json.loads((folder / "config.json").read_text())
+    del config["init_args"]["weight_decay_rule"]  # a folder from before the option
+    (folder / "config.json").write_text(json.dumps(config))
+    assert DiffusionPolicy.from_pretrained(folder, inference=False).weight_decay_rule == "matrices"
+
+
 def test_adamw_is_fused_only_where_lightning_can_clip_its_gradients() -> None:
     """Lightning's mixed-precision plugin raises on gradient clipping with a fused optimizer (it unscales
     inside its step): the paper-size bf16-mixed fit with gradient_clip_val must keep the unfused AdamW."""

@@ -281,3 +281,39 @@ def test_bf16_predictions_from_bf16_weight_copies_are_autocasts_bit_for_bit(merg
     assert torch.equal(policy.predict_action(obs, noise=noise), changed)
     policy.set_inference_precision("32-true")
     assert policy.bf16_weights is None  # the copies are freed
+
+
+@pytest.mark.parametrize("precision", ["32-true", "bf16-mixed"])
+@pytest.mark.parametrize("make", [tiny_cage, tiny_dp], ids=["cage", "dp"])
+def test_new_weights_predict_without_the_old_weights_frame_tokens_or_bf16_copies(make, precision) -> None:
+    """`load_state_dict` and `train()` (after which a phase of training, or WeightAveraging's swaps through
+    ``.data``, may change the weights) drop the cached frame tokens and bf16 copies: predictions are those
+    of a policy prepared with the new weights. `eval()` keeps them."""
+    torch.manual_seed(0)
+    policy, other = make().eval(), make().eval()
+    for prepared in (policy, other):
+        prepared.prepare_for_inference()
+        prepared.set_inference_precision(precision)
+    obs = next(sliding_windows(policy, 1, 1))
+    noise = torch.randn(2, policy.action_horizon, 10)
+    first = [p.detach().clone() for p in policy.parameters()]
+    old, new = policy.predict_action(obs, noise=noise), other.predict_action(obs, noise=noise)
+    assert not torch.allclose(old, new, atol=1e-3)
+    policy.eval()
+    assert len(policy.token_cache._tokens) > 0
+    assert policy.bf16_weights is None or policy.bf16_weights.nbytes > 0
+    clone = copy.deepcopy(policy)  # the copy's hook is its own
+    clone.load_state_dict(other.state_dict())
+    assert len(clone.token_cache._tokens) == 0 and len(policy.token_cache._tokens) > 0
+
+    policy.load_state_dict(other.state_dict())
+    assert len(policy.token_cache._tokens) == 0
+    assert policy.bf16_weights is None or policy.bf16_weights.nbytes == 0
+    assert torch.equal(policy.predict_action(obs, noise=noise), new)
+    with torch.no_grad():
+        for p, weight in zip(policy.parameters(), first, strict=True):
+            p.data.copy_(weight)  # as WeightAveraging swaps weights: no version counter notices
+    policy.train().eval()
+    assert len(policy.token_cache._tokens) == 0
+    assert policy.bf16_weights is None or policy.bf16_weights.nbytes == 0
+    assert torch.equal(policy.predict_action(obs, noise=noise), old)

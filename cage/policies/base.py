@@ -3,15 +3,14 @@
 It owns what is the same for CAGE, DP and RISE-lite: the DDIM noise schedule, the epsilon loss, the
 denoising loop, the action codec (normalization restored from the checkpoint), optimizers and
 schedules, `predict_action` in the robot frame, and `save_pretrained` / `from_pretrained` (the folder
-format lives in `cage.policies.folder`).
+format lives in `cage.policies.folder`; the deployment speed-ups in `cage.policies.inference`).
 A subclass says what it observes (`data_spec`), how it encodes observations and how it predicts noise.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, get_args
 
@@ -24,22 +23,19 @@ from torch import nn
 from torchmetrics import MeanMetric
 
 from cage import constants as K
-from cage.constants import InferencePrecision
 from cage.data.actions import ActionCodec, Representation, change_frame, invert_pose, pose10_to_matrix
 from cage.data.augment import FrameResize
 from cage.data.observation import camera_extrinsics, observation_batch
 from cage.data.spec import DataSpec
-from cage.policies.bf16_weights import Bf16Weights
-from cage.policies.compiled import CompiledDenoiser
 from cage.policies.folder import jsonable_config, load_policy, per_axis_reach, save_policy
-from cage.policies.frame_cache import FrameTokenCache
+from cage.policies.inference import InferenceSpeedups
 from cage.policies.metrics import ACTION_ERRORS, pose_errors
-from cage.policies.optim import parameter_groups
+from cage.policies.optim import WeightDecayRule, parameter_groups
 
 CHECKPOINT_MANIFEST_KEY = "cage_data_manifest"  # the training data's manifest inside a checkpoint
 
 
-class DiffusionPolicy(pl.LightningModule):
+class DiffusionPolicy(InferenceSpeedups, pl.LightningModule):
     """Shared training, sampling and export logic of the diffusion policies.
 
     Args:
@@ -56,7 +52,9 @@ class DiffusionPolicy(pl.LightningModule):
         num_inference_steps: DDIM steps when sampling actions (official CAGE evaluation: 16).
         beta_schedule: diffusers beta schedule (official: "squaredcos_cap_v2").
         lr: peak learning rate of AdamW.
-        weight_decay: AdamW weight decay; norms, biases and embeddings get none.
+        weight_decay: AdamW weight decay of the parameters that ``weight_decay_rule`` picks.
+        weight_decay_rule: "matrices": the Linear and convolution weight matrices only, no norms, biases
+            or embeddings; "all": every trainable parameter, as the official CAGE code (`parameter_groups`).
         betas: AdamW betas.
         warmup_steps: linear warm-up steps of the cosine schedule.
         encoder_lr_ratio: learning-rate factor for the image encoder's trainable weights.
@@ -76,6 +74,7 @@ class DiffusionPolicy(pl.LightningModule):
         beta_schedule: str = "squaredcos_cap_v2",
         lr: float = 1e-4,
         weight_decay: float = 1e-2,
+        weight_decay_rule: WeightDecayRule = "matrices",
         betas: tuple[float, float] = (0.9, 0.999),
         warmup_steps: int = 500,
         encoder_lr_ratio: float = 1.0,
@@ -85,6 +84,10 @@ class DiffusionPolicy(pl.LightningModule):
             raise ValueError(
                 f"need 1 <= num_inference_steps <= num_train_timesteps, got {num_inference_steps=}"
             )
+        if weight_decay_rule not in get_args(WeightDecayRule):
+            raise ValueError(
+                f"weight_decay_rule must be one of {get_args(WeightDecayRule)}, got {weight_decay_rule!r}"
+            )
         self.cameras = tuple(cameras)
         self.obs_horizon = obs_horizon
         self.action_horizon = action_horizon
@@ -93,6 +96,7 @@ class DiffusionPolicy(pl.LightningModule):
         self.frame_resize = frame_resize
         self.num_inference_steps = num_inference_steps
         self.lr, self.weight_decay, self.betas = lr, weight_decay, tuple(betas)
+        self.weight_decay_rule = weight_decay_rule
         self.warmup_steps, self.encoder_lr_ratio = warmup_steps, encoder_lr_ratio
         # Values from the official CAGE code; the other arguments stay diffusers defaults
         # (clip_sample=True, set_alpha_to_one=True), as there. Never rely on diffusers' own defaults
@@ -108,9 +112,7 @@ class DiffusionPolicy(pl.LightningModule):
         self.sampling_scheduler = DDIMScheduler.from_config(self.noise_scheduler.config)
         self.action_codec = ActionCodec(action_representation)
         self.data_manifest: dict[str, Any] | None = None
-        self.token_cache: FrameTokenCache | None = None  # set by `prepare_for_inference`
-        self.compiled_denoiser: CompiledDenoiser | None = None  # set by `compile_denoiser`
-        self.bf16_weights: Bf16Weights | None = None  # set by `set_inference_precision("bf16-mixed")`
+        self.init_speedups()
         # Means over every validation / test sample of all ranks (torchmetrics syncs them under DDP); their
         # states are not persistent, so weights and checkpoints are unchanged.
         self.val_errors = nn.ModuleDict({name: MeanMetric() for name in ACTION_ERRORS})
@@ -158,68 +160,6 @@ class DiffusionPolicy(pl.LightningModule):
     def referenced_state_keys(self) -> set[str]:
         """State-dict keys of frozen pretrained weights that are referenced by name, never saved."""
         return set()
-
-    def prepare_for_inference(self) -> None:
-        """Make the policy faster for deployment; it is not trained afterwards.
-
-        A policy whose ``encoder`` encodes each frame on its own (``encode_frames``) keeps each frame's
-        tokens from one prediction to the next (`image_tokens`).
-        """
-        if hasattr(getattr(self, "encoder", None), "encode_frames"):
-            self.token_cache = FrameTokenCache()
-
-    def compile_denoiser(self, mode: str | None = None, backend: str | Callable = "inductor") -> None:
-        """From now on, `sample_actions` calls `predict_noise` compiled into one graph (`torch.compile`).
-
-        At batch 1 on a GPU the denoising calls of a prediction are launch-bound: ``mode`` None picks
-        "reduce-overhead" there (CUDA graphs; every step's inputs are ready before the loop, see
-        `FixedCondition`) and torch's default mode elsewhere (on a CPU it gains nothing measurable). The
-        graph is built at the first prediction, again for a new batch size or dtype. If compiling or the
-        compiled call fails, that is warned about once and the denoiser runs eagerly from then on.
-        """
-        if mode is None and self.device.type == "cuda":
-            mode = "reduce-overhead"
-        self.compiled_denoiser = CompiledDenoiser(self.predict_noise, type(self).__name__, mode, backend)
-
-    def set_inference_precision(self, precision: InferencePrecision) -> None:
-        """Predict in float32 ("32-true") or under bf16 autocast ("bf16-mixed": native on GPUs from Ampere on
-        and on CPUs with AVX-512 BF16 or AMX, emulated and slower on others). Inputs and the returned poses
-        stay float32; the frame-token cache keeps tokens apart by precision. In bf16 the Linear and
-        convolution weights run from bf16 copies made once (`Bf16Weights`: autocast's results, without
-        casting every weight at every prediction); "32-true" frees them."""
-        if precision not in get_args(InferencePrecision):
-            raise ValueError(f"precision must be one of {get_args(InferencePrecision)}, got {precision!r}")
-        self.bf16_weights = Bf16Weights(self) if precision == "bf16-mixed" else None
-
-    @property
-    def inference_precision(self) -> InferencePrecision:
-        """What `set_inference_precision` set ("32-true" until then)."""
-        return "32-true" if self.bf16_weights is None else "bf16-mixed"
-
-    @contextmanager
-    def precision_region(self) -> Iterator[None]:
-        """What `predict_action` runs its networks under: in bf16, autocast with the weight copies swapped
-        in; in float32 nothing of its own (the caller's autocast, if any, applies)."""
-        if self.bf16_weights is None:
-            yield
-            return
-        with torch.autocast(self.device.type, dtype=torch.bfloat16), self.bf16_weights.swapped_in():
-            yield
-
-    def reset(self) -> None:
-        """Forget the frames of earlier predictions (at the start of an episode)."""
-        if self.token_cache is not None:
-            self.token_cache.clear()
-
-    def image_tokens(self, images: dict[str, torch.Tensor]) -> torch.Tensor:
-        """camera -> uint8 (B, T_o, 3, S, S) frames -> (B, N_cam, T_o, L, D) tokens of ``self.encoder``.
-
-        After `prepare_for_inference`, in eval mode without autograd, through the token cache: only frames
-        that the previous prediction did not see are encoded.
-        """
-        if self.token_cache is None or self.training or torch.is_grad_enabled():
-            return self.encoder(images)
-        return self.token_cache.tokens(self.encoder, images)
 
     # ----------------------------------------------------------------------------------------------
     # Diffusion
@@ -390,9 +330,8 @@ class DiffusionPolicy(pl.LightningModule):
         return pose_errors(predicted, self._decode_to_robot_frame(batch[K.ACTION], batch))
 
     def configure_optimizers(self) -> dict[str, Any]:
-        param_groups = parameter_groups(
-            self, self.encoder_parameters(), self.lr, self.weight_decay, self.encoder_lr_ratio
-        )
+        rates = (self.lr, self.weight_decay, self.encoder_lr_ratio, self.weight_decay_rule)
+        param_groups = parameter_groups(self, self.encoder_parameters(), *rates)
         # The fused kernel: one pass over every tensor (AdamW's per-tensor loop cost 29 ms a step on 2 CPU
         # cores, fused 8 ms). Lightning refuses gradient clipping with it under mixed precision (it unscales
         # inside its step), so mixed-precision fits keep the default.

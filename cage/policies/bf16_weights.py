@@ -30,9 +30,12 @@ AUTOCAST_BF16_LAYERS = (
 class Bf16Weights:
     """bf16 copies of ``module``'s Linear and convolution weights, swapped in for an autocast region.
 
-    A copy is made at the first region and again when its weight has changed since (loaded, trained,
-    replaced): the parameter's version counter or storage differs. Outside a region the module holds its
-    float32 weights, untouched. The copies cost half the float32 bytes of those weights.
+    A copy is made at the first region and again when its parameter's version counter or storage has
+    changed since: an in-place op on the parameter (`load_state_dict`, an unfused optimizer step) or a new
+    parameter. Writes through ``p.data`` (Lightning's WeightAveraging swaps) and fused optimizer steps
+    (AdamW ``fused=True``) change neither: `invalidate` after them (`DiffusionPolicy` does on its
+    `load_state_dict` and `train()`). Outside a region the module holds its float32 weights, untouched. The
+    copies cost half the float32 bytes of those weights.
     """
 
     def __init__(self, module: nn.Module):
@@ -52,6 +55,10 @@ class Bf16Weights:
     def nbytes(self) -> int:
         """Bytes the copies hold."""
         return sum(copy.nbytes for *_, copy in self._copies.values())
+
+    def invalidate(self) -> None:
+        """Forget every copy: each is made again at the next region."""
+        self._copies = {}
 
     @contextmanager
     def swapped_in(self) -> Iterator[None]:

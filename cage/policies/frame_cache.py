@@ -4,8 +4,9 @@ A policy predicting every N control steps from T_o frames per camera sees min(N,
 camera and call; the rest were encoded by an earlier call. Each frame is encoded on its own (no encoder
 mixes frames), so its tokens can be kept. Entries are addressed by the frame's content (its cropped
 uint8 pixels, camera and precision): a hit is a frame with the same bytes, whose tokens are the same, so
-a reset or refilled history cannot reach stale tokens. Each call keeps only the entries it used: the cache
-holds one window of frames per episode of the batch.
+a reset or refilled history cannot reach stale tokens. The encoder's weights are not in the address: after
+they change the cache must be cleared (`DiffusionPolicy` does on its `load_state_dict` and `train()`). Each
+call keeps only the entries it used: the cache holds one window of frames per episode of the batch.
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ class FrameTokenCache:
         self.misses = 0  # frames encoded
 
     def clear(self) -> None:
+        """Forget every frame (a new episode, or new encoder weights)."""
         self._tokens.clear()
 
     def tokens(self, encoder: FrameEncoder, images: dict[str, torch.Tensor]) -> torch.Tensor:

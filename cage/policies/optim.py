@@ -1,20 +1,25 @@
-"""The policies' optimizer parameter groups: weight decay by module type, the encoder at its own rate."""
+"""The policies' optimizer parameter groups: weight decay by a rule, the encoder at its own rate."""
 
 from __future__ import annotations
 
 from collections.abc import Iterable
-from typing import Any
+from typing import Any, Literal
 
 from torch import nn
 
-# Modules whose weight matrices get weight decay (minGPT's rule, as the official CAGE code's optim groups):
-# everything else, biases, norms, embeddings and parameters held directly (positional embeddings, latents,
-# tokens), gets none. By type, never by name: a Linear of the diffusion-step MLP is a weight like any other.
+# Which parameters get weight decay. "matrices": the weight matrices of `DECAYED_MODULES` (minGPT's rule,
+# this code's default); "all": every trainable parameter, as the official CAGE code's `get_optim_groups`
+# (its CAGE and its DP baseline alike).
+WeightDecayRule = Literal["matrices", "all"]
+
+# Modules whose weight matrices get weight decay under "matrices": everything else, biases, norms,
+# embeddings and parameters held directly (positional embeddings, latents, tokens), gets none. By type,
+# never by name: a Linear of the diffusion-step MLP is a weight like any other.
 DECAYED_MODULES = (nn.Linear, nn.Conv1d, nn.Conv2d, nn.Conv3d, nn.ConvTranspose1d, nn.ConvTranspose2d)
 
 
 def decays(module: nn.Module, name: str) -> bool:
-    """Whether parameter ``name`` held directly by ``module`` gets weight decay."""
+    """Whether parameter ``name`` held directly by ``module`` gets weight decay under "matrices"."""
     if isinstance(module, nn.MultiheadAttention):
         return name in ("in_proj_weight", "q_proj_weight", "k_proj_weight", "v_proj_weight")
     return isinstance(module, DECAYED_MODULES) and name == "weight"
@@ -26,6 +31,7 @@ def parameter_groups(
     lr: float,
     weight_decay: float,
     encoder_lr_ratio: float,
+    rule: WeightDecayRule = "matrices",
 ) -> list[dict[str, Any]]:
     """AdamW groups of ``model``'s trainable parameters: (encoder or not) x (decayed or not).
 
@@ -33,8 +39,9 @@ def parameter_groups(
         model: the policy.
         encoder_parameters: those trained at ``lr * encoder_lr_ratio`` (the image encoder's).
         lr: the learning rate of the rest.
-        weight_decay: the decay of the weight matrices (`decays`); the other parameters get none.
+        weight_decay: the decay of the parameters that ``rule`` decays; the others get none.
         encoder_lr_ratio: the encoder's learning rate relative to ``lr``.
+        rule: "matrices" (the weight matrices, `decays`) or "all" (`WeightDecayRule`).
     """
     encoder_ids = {id(p) for p in encoder_parameters}
     groups: dict[tuple[bool, bool], list[nn.Parameter]] = {}
@@ -42,7 +49,8 @@ def parameter_groups(
         for name, param in module.named_parameters(recurse=False):
             if not param.requires_grad:
                 continue
-            groups.setdefault((id(param) in encoder_ids, not decays(module, name)), []).append(param)
+            no_decay = rule == "matrices" and not decays(module, name)
+            groups.setdefault((id(param) in encoder_ids, no_decay), []).append(param)
     return [
         {
             "params": params,

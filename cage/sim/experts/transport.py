@@ -18,13 +18,16 @@ TIP_CLEARANCE = 0.006  # m between the finger tips and the table at the grasp
 
 
 class TransportExpert(ScriptedExpert):
-    """Reach above the object, descend, close, lift, carry, lower, open, retreat.
+    """Reach above the object, descend, close, lift, carry, open, retreat.
 
     Variations per episode: speed, the approach point (offset and height above the object), the grasp
-    (offset from the object's centre, yaw error), lift and drop heights and the drop point.
+    (offset from the object's centre, yaw error), the lift height and the drop point.
     """
 
-    revision = 2  # 2: the choices no camera shows vary little (DROP_REGION, lift height, carry turn)
+    # 2: the choices no camera shows vary little (DROP_REGION, lift height, carry turn).
+    # 3: the block is let go at carrying height, over the drop point. Lowered first, a policy that had
+    #    lifted too little pressed it into the table and never opened (docs/learning-on-cpu.md).
+    revision = 3
 
     def plan(self) -> Iterator[Waypoint]:
         env, rng = self.env, self.rng
@@ -53,8 +56,7 @@ class TransportExpert(ScriptedExpert):
         x_min, x_max, y_min, y_max = DROP_REGION
         drop_xy = np.array([rng.uniform(x_min, x_max), rng.uniform(y_min, y_max)])
         carry_rotation = tool_rotation(yaw + rng.uniform(-0.1, 0.1))
-        yield Waypoint(np.array([*drop_xy, lift[2]]), carry_rotation, 0.0)
-        drop = np.array([*drop_xy, grasp[2] + rng.uniform(0.02, 0.04)])
+        drop = np.array([*drop_xy, lift[2]])
         yield Waypoint(drop, carry_rotation, 0.0)
-        yield Waypoint(drop, carry_rotation, open_width, min_ticks=4)  # release
-        yield Waypoint(drop + np.array([0.0, 0.0, 0.10]), carry_rotation, open_width)
+        yield Waypoint(drop, carry_rotation, open_width, min_ticks=4)  # release: the block falls 11-13 cm
+        yield Waypoint(drop + np.array([0.0, 0.0, 0.05]), carry_rotation, open_width)

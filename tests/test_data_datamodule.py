@@ -26,7 +26,7 @@ from cage.constants import (
     PROPRIO,
     REFERENCE_POSE,
 )
-from cage.data import shards
+from cage.data import shard_reader
 from cage.data.actions import pose10_to_matrix
 from cage.data.augment import Augmenter, center_crop, eval_transform, preprocess_frames
 from cage.data.datamodule import DemoDataModule, split_episodes
@@ -134,14 +134,14 @@ def test_two_ranks_two_workers_cover_each_window_once_per_epoch(shard_dir):
 
 def test_each_episode_decoded_once_per_pass(shard_dir, monkeypatch):
     decoded: list[tuple[str, int]] = []  # (episode key, frames decoded)
-    decode = shards.decode_record
+    decode = shard_reader.decode_record
 
     def spy(record, shard_set, entry, cameras=None, depth_cameras=None):
         episode = decode(record, shard_set, entry, cameras, depth_cameras)
         decoded.append((entry["key"], episode.num_frames * len(episode.frames)))
         return episode
 
-    monkeypatch.setattr(shards, "decode_record", spy)
+    monkeypatch.setattr(shard_reader, "decode_record", spy)
     datamodule = make_datamodule(shard_dir, val_episodes=2)
     for dataset, loader in ((datamodule.train_set, datamodule.train_dataloader()),
                             (datamodule.val_set, datamodule.val_dataloader())):  # fmt: skip

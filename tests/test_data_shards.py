@@ -1,4 +1,4 @@
-"""Episode schema, shard writer, manifest and reader (cage/data/{episode,shards,manifest}.py)."""
+"""Episode schema, shard writer, manifest and reader (cage/data/{episode,shards,manifest,shard_reader}.py)."""
 
 import dataclasses
 import io

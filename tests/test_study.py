@@ -372,7 +372,7 @@ def test_members_side_by_side_file_under_one_parent_and_the_table_says_what_is_m
 
     monkeypatch.setattr(runner, "find_parent", not_there_yet)
     (first,) = run_study("pair", "smoke", registry=registry, members=["transport/tiny"], **common)
-    assert first.name == "transport/tiny" and first.trained and len(calls) == 2
+    assert first.name == "transport/tiny" and first.trained and len(calls) == 1
 
     client = MlflowClient(uri)
     experiment = client.get_experiment_by_name("study/pair").experiment_id

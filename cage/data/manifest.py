@@ -1,8 +1,8 @@
 """The metadata side of a shard set: ``manifest.json``, shard selection and integrity checks.
 
-`cage.data.shards` writes and decodes episodes; this module knows what a shard set contains without
-reading any image: which cameras (with sizes, depth, calibration), which episodes in which shard, and
-the action / proprio statistics. Every error names the manifest or shard file and the field.
+`cage.data.shards` writes episodes and `cage.data.shard_reader` decodes them; this module knows what a shard
+set contains without reading any image: which cameras (with sizes, depth, calibration), which episodes in
+which shard, and the action / proprio statistics. Every error names the manifest or shard file and the field.
 """
 
 from __future__ import annotations

@@ -15,12 +15,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from cage import tracking
-from cage.study.runner import (
+from cage.study.runner import StudyError
+from cage.study.runs import (
     LEVELS,
     MEMBERS,
     PRESET_DESCRIPTION,
     STAGES,
-    StudyError,
     experiment_name,
     find_parent,
     member_runs,

@@ -39,14 +39,33 @@ from cage.study.registry import (
     Study,
     load_registry,
 )
+from cage.study.runs import (
+    DONE,
+    EVALUATING,
+    FAILED,
+    FINGERPRINT,
+    LEVELS,
+    MEMBER,
+    MEMBERS,
+    PRESET,
+    PRESET_DESCRIPTION,
+    ROLE,
+    SEED,
+    STAGES,
+    STATUS,
+    STUDY,
+    SUPERSEDED,
+    TRAINING,
+    create_parent,
+    end_interrupted_runs,
+    end_share,
+    experiment_name,
+    find_parent,
+    member_runs,
+    replicate,
+)
 from cage.utils import safe_file_name
 
-ROLE, STUDY, PRESET, MEMBER, STATUS, FINGERPRINT, SEED = (
-    f"{tracking.TAG}{k}" for k in ("role", "study", "preset", "member", "status", "fingerprint", "seed")
-)
-MEMBERS, LEVELS, STAGES = (f"{tracking.TAG}{k}" for k in ("members", "levels", "stages"))
-PRESET_DESCRIPTION = f"{tracking.TAG}preset_description"  # what the table's rows hold at this preset
-TRAINING, EVALUATING, DONE, FAILED, SUPERSEDED = "training", "evaluating", "done", "failed", "superseded"
 # A member trains in this process on one device, whatever its configs say: Lightning's DDP would start
 # every other rank by running this process's command line again, the whole `cage study run`. Members
 # scale out side by side instead (``members``, launch/study.sbatch); one experiment on several GPUs is a
@@ -64,74 +83,6 @@ class MemberOutcome:
     run_id: str
     trained: bool  # False: skipped, finished earlier with the same fingerprint
     seed: int | None = None
-
-
-def experiment_name(study: str) -> str:
-    return f"study/{study}"
-
-
-def find_parent(client, experiment_id: str, study: str, preset: str):
-    """The parent run of ``study`` at ``preset`` (the first created, should processes that started
-    together have made several), or None."""
-    runs = client.search_runs(
-        [experiment_id],
-        filter_string=(
-            f"tags.`{ROLE}` = 'study' and tags.`{STUDY}` = '{study}' and tags.`{PRESET}` = '{preset}'"
-        ),
-        max_results=10_000,
-    )
-    return min(runs, key=lambda run: (run.info.start_time, run.info.run_id)) if runs else None
-
-
-def _create_parent(client, experiment_id: str, study: Study, preset: str):
-    """A new parent run, or the one another process created meanwhile (its own is deleted): two
-    processes that find no parent and both create one end up under the same."""
-    created = client.create_run(
-        experiment_id,
-        run_name=f"{study.name} ({preset})",
-        tags={ROLE: "study", STUDY: study.name, PRESET: preset, "mlflow.note.content": study.description},
-    )
-    parent = find_parent(client, experiment_id, study.name, preset)
-    if parent.info.run_id != created.info.run_id:
-        client.delete_run(created.info.run_id)
-    return parent
-
-
-def member_runs(
-    client, experiment_id: str, parent_id: str, finished: bool = False
-) -> dict[tuple[str, str | None], object]:
-    """(member name, seed) -> its newest run under ``parent_id`` that is not superseded (``finished``: of
-    those, the newest that finished, trained, evaluated and logged: the one a report shows). The seed is
-    the run's ``cage.seed`` tag: None where Lightning drew it, and on runs made before studies had seeds."""
-    runs = client.search_runs(
-        [experiment_id],
-        filter_string=f"tags.`mlflow.parentRunId` = '{parent_id}'",
-        order_by=["attributes.start_time DESC"],
-        max_results=10_000,
-    )
-    newest: dict[str, object] = {}
-    for run in runs:
-        tags = run.data.tags
-        if finished and tags.get(STATUS) != DONE:
-            continue
-        key = (tags.get(MEMBER), tags.get(SEED))
-        if tags.get(STATUS) != SUPERSEDED and key not in newest:
-            newest[key] = run
-    return newest
-
-
-def _replicate(runs: dict[tuple[str, str | None], object], member: Member, seed: int | None):
-    """The run of ``member`` trained with ``seed`` among ``runs`` (`member_runs`), or None."""
-    return next((runs[key] for key in _run_keys(member, seed) if key in runs), None)
-
-
-def _run_keys(member: Member, seed: int | None) -> list[tuple[str, str | None]]:
-    """The (member, seed tag) keys of ``member``'s run at ``seed``, the preferred first. A run without a
-    seed tag is its run at its configs' seed (made before studies had seeds), or at a seed Lightning drew."""
-    name = member.experiment.name
-    if seed is None:
-        return [(name, None)]
-    return [(name, str(seed))] + ([(name, None)] if seed == member.seed else [])
 
 
 def run_study(
@@ -182,7 +133,7 @@ def run_study(
 
     parent = find_parent(client, experiment_id, name, preset)
     existing = member_runs(client, experiment_id, parent.info.run_id, finished=True) if parent else {}
-    finished = {(m.experiment.name, seed): _replicate(existing, m, seed) for m, seed in jobs}
+    finished = {(m.experiment.name, seed): replicate(existing, m, seed) for m, seed in jobs}
     # Any of a member's seeds, not only those asked for: a new seed of a changed member would not be a
     # replicate of the others.
     stale = {
@@ -206,7 +157,7 @@ def run_study(
             "Pass --force to retrain them (their old runs are kept, marked superseded)."
         )
     if parent is None:
-        parent = _create_parent(client, experiment_id, study, preset)
+        parent = create_parent(client, experiment_id, study, preset)
     parent_id = parent.info.run_id
     client.update_run(parent_id, status="RUNNING")
     # Tags, not params: a study may gain members or levels between two runs (params are immutable).
@@ -228,7 +179,7 @@ def run_study(
                     MemberOutcome(member.experiment.name, previous.info.run_id, trained=False, seed=seed)
                 )
                 continue
-            _end_interrupted_runs(client, experiment_id, parent_id, member, seed)
+            end_interrupted_runs(client, experiment_id, parent_id, member, seed)
             run_id = _run_member(
                 client, uri, experiment_id, parent_id, study, chosen, member, Path(out), Path(data_root),
                 seed, replicate=seeds is not None, progress=progress,
@@ -243,9 +194,9 @@ def run_study(
 
         report_study(name, preset, out=out, tracking_uri=uri)
     except BaseException:
-        _end_share(client, experiment_id, parent_id, study, failed=True)
+        end_share(client, experiment_id, parent_id, study, failed=True)
         raise
-    _end_share(client, experiment_id, parent_id, study, failed=False)
+    end_share(client, experiment_id, parent_id, study, failed=False)
     return outcomes
 
 
@@ -276,21 +227,6 @@ def check_evaluation_protocol(reg: Registry, study: Study, members: list[Member]
             )
 
 
-def _end_share(client, experiment_id: str, parent_id: str, study: Study, failed: bool) -> None:
-    """The parent run's status once this process's share has ended: it stays RUNNING while a member of
-    another process is training or evaluating (that process sets it when it ends: each tags its own
-    members before it looks at the others', so the last to end sees them all), else FAILED if this share
-    failed or a member's newest run did, else FINISHED (the report lists members never run)."""
-    states = [
-        run.data.tags.get(STATUS)
-        for (member, _), run in member_runs(client, experiment_id, parent_id).items()
-        if member in study.experiments
-    ]
-    if any(state in (TRAINING, EVALUATING) for state in states):
-        return
-    client.set_terminated(parent_id, status="FAILED" if failed or FAILED in states else "FINISHED")
-
-
 def _selected(study: Study, members: list[str] | None) -> tuple[str, ...]:
     """The study's experiments that ``members`` names, in the study's order (all for None)."""
     if members is None:
@@ -302,23 +238,6 @@ def _selected(study: Study, members: list[str] | None) -> tuple[str, ...]:
             f"its members: {', '.join(study.experiments)}"
         )
     return tuple(e for e in study.experiments if e in members)
-
-
-def _end_interrupted_runs(
-    client, experiment_id: str, parent_id: str, member: Member, seed: int | None
-) -> None:
-    """Runs of ``member`` at ``seed`` still RUNNING before it trains again were cut off (killed, out of
-    memory): a member's seed trains in one process at a time, so none of them is live. They end KILLED,
-    tagged failed."""
-    runs = client.search_runs(
-        [experiment_id],
-        filter_string=f"tags.`mlflow.parentRunId` = '{parent_id}' and attributes.status = 'RUNNING'",
-        max_results=10_000,
-    )
-    for run in runs:
-        if (run.data.tags.get(MEMBER), run.data.tags.get(SEED)) in _run_keys(member, seed):
-            client.set_tag(run.info.run_id, STATUS, FAILED)
-            client.set_terminated(run.info.run_id, status="KILLED")
 
 
 def _run_member(

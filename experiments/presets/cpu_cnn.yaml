@@ -4,10 +4,11 @@
 # learn to find the block (docs/learning-on-cpu.md); spatial-softmax keypoints over a 21 x 21
 # map do. The boxes after the encoder are CAGE's: the causal perceiver (T_o latents) and the Attn-UNet.
 trainer:
-  # The budget: 45 minutes. make demo's 100 demonstrations (90 train episodes) make 247 steps an epoch at
-  # batch 32, which trains on ~30 % more samples a second than batch 16 on 2 cores (79 against 60; the
-  # batch-16 preset: 17 epochs, 8,381 steps, in 40 minutes on a fast day, 15 in 38 to 43 on others).
-  # 20 epochs (4,940 steps) end the cosine schedule inside the guard on a slower day too.
+  # The budget: 45 minutes. make demo's 100 demonstrations (90 train episodes) make 216 steps an epoch at
+  # batch 32 (247 before expert revision 3's shorter episodes), which trains on ~30 % more samples a second
+  # than batch 16 on 2 cores (79 against 60; the batch-16 preset: 17 epochs, 8,381 steps, in 40 minutes on
+  # a fast day, 15 in 38 to 43 on others). 20 epochs (4,320 steps) end the cosine schedule inside the
+  # guard on a slower day too: 16 to 22 minutes on a Zen 5 EPYC, 28 to 36 for 4,860 steps on an AVX2 one.
   max_epochs: 20
   max_time: "00:00:45:00"
   check_val_every_n_epoch: 5

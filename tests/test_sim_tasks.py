@@ -91,6 +91,19 @@ def test_the_dumping_experts_turn_to_the_side_is_one_motion_whatever_the_heading
     assert headings[0] * headings[1] < 0, f"headings of one sign: {np.degrees(headings)}"
 
 
+def test_the_transport_expert_lets_go_over_the_drop_region_at_carrying_height(transport: TabletopEnv) -> None:
+    # Revision 3: lowered to the table first, a policy that had lifted too little pressed the block into
+    # it and never opened; a release at carrying height needs no judging of the height above the table.
+    for seed in (0, 1):
+        actions = seeded_rollout(transport, seed).actions
+        closed = np.flatnonzero(actions[:, 9] == 0.0)
+        release = closed[-1] + 1  # the first command that opens again
+        grasp_z, release_z = actions[closed[0], 2], actions[release, 2]
+        assert release_z - grasp_z > 0.10, f"seed {seed}: let go {release_z - grasp_z:.3f} m above the grasp"
+        x_min, x_max, y_min, y_max = transport_expert.DROP_REGION
+        assert x_min <= actions[release, 0] <= x_max and y_min <= actions[release, 1] <= y_max
+
+
 def test_a_gripper_that_never_closes_reaches_but_does_not_grasp(transport: TabletopEnv) -> None:
     rng = np.random.default_rng(3)
     init = sample_init(transport.spec, rng)

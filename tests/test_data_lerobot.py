@@ -22,9 +22,10 @@ import pyarrow.parquet as pq  # noqa: E402
 
 from cage.cli import main  # noqa: E402
 from cage.data.shards import iter_episodes, resolve_shards  # noqa: E402
-from cage.data.sources.lerobot import LeRobotSource, convert_lerobot, decode_frames  # noqa: E402
+from cage.data.sources.lerobot import LeRobotSource, convert_lerobot  # noqa: E402
 from cage.data.sources.poses import PoseMapping, rotation_matrices  # noqa: E402
 from cage.data.sources.report import REPORT_NAME  # noqa: E402
+from cage.data.sources.video import decode_frames  # noqa: E402
 
 FPS = 10
 LENGTHS = (24, 30)

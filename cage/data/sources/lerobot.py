@@ -32,6 +32,7 @@ from cage.data.episode import CAMERA_NAME, Episode
 from cage.data.shards import camera_layout, layout_difference
 from cage.data.sources.poses import PoseMapping
 from cage.data.sources.report import write_converted, write_report
+from cage.data.sources.video import decode_frames, require_av
 from cage.utils import progress_bar
 
 V2_VERSIONS, V3_VERSIONS = ("v2.0", "v2.1"), ("v3.0",)
@@ -41,7 +42,6 @@ DEFAULT_PATHS = {  # (data_path, video_path) where info.json has none
     "v3": ("data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
            "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"),
 }  # fmt: skip
-_SLACK = 1e-6  # seconds: float32 timestamps and rational pts times round differently
 
 
 class LeRobotEpisodeError(ValueError):
@@ -66,51 +66,6 @@ def parse_cameras(cameras: str | Mapping[str, str]) -> dict[str, str]:
     return mapping
 
 
-def decode_frames(path: Path, times: np.ndarray, fps: float, where: str) -> np.ndarray:
-    """uint8 (T, H, W, 3): for each time (s), the frame of ``path`` whose pts time is nearest it.
-
-    Seeks to the keyframe before the first time and stops after the last, so an episode in the middle
-    of a v3.0 file costs its own frames (and one GOP), not the whole file.
-    """
-    av = _av()
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such video ({where})")
-    times = np.asarray(times, dtype=np.float64)
-    tolerance = 0.5 / fps + _SLACK
-    low, high = times.min() - tolerance, times.max() + tolerance
-    stamps, images = [], []
-    with av.open(str(path)) as container:
-        if not container.streams.video:
-            raise LeRobotEpisodeError(f"{path}: no video stream ({where})")
-        stream = container.streams.video[0]
-        stream.thread_type = "AUTO"
-        if low > 0:
-            container.seek(int(low / stream.time_base), stream=stream, backward=True, any_frame=False)
-        for frame in container.decode(stream):
-            if frame.time is not None and frame.time > high:
-                break
-            if frame.time is not None and frame.time >= low:
-                stamps.append(frame.time)
-                images.append(frame.to_ndarray(format="rgb24"))
-    if not images:
-        raise LeRobotEpisodeError(f"{path}: no frame between {low:.3f} s and {high:.3f} s ({where})")
-    order = np.argsort(stamps, kind="stable")
-    sorted_stamps = np.asarray(stamps)[order]
-    right = np.clip(np.searchsorted(sorted_stamps, times), 0, len(order) - 1)
-    left = np.clip(right - 1, 0, len(order) - 1)
-    nearest = np.where(
-        np.abs(sorted_stamps[left] - times) <= np.abs(sorted_stamps[right] - times), left, right
-    )
-    bad = np.abs(sorted_stamps[nearest] - times) > tolerance
-    if bad.any():
-        i = int(np.argmax(bad))
-        raise LeRobotEpisodeError(
-            f"{path}: frame {i} ({where}) is at {times[i]:.4f} s of the video, the nearest video frame at "
-            f"{sorted_stamps[nearest[i]]:.4f} s, more than half a frame period (1/{fps:g} s) away"
-        )
-    return np.stack([images[order[k]] for k in nearest])
-
-
 class LeRobotSource:
     """A LeRobot dataset folder, read as cage episodes (arguments: see `convert_lerobot`).
 
@@ -127,7 +82,7 @@ class LeRobotSource:
         state_key: str = "observation.state",
         action_key: str = "action",
     ) -> None:
-        _av()  # before anything is read: without PyAV no episode converts
+        require_av()  # before anything is read: without PyAV no episode converts
         self.root = Path(root).expanduser()
         self.info_path = self.root / "meta" / "info.json"
         self.info = _read_json(self.info_path)
@@ -203,7 +158,7 @@ class LeRobotSource:
                             f"{self.root} episode {index}: cameras differ from the first kept episode's "
                             f"(episode {self.kept[0]}): {difference}; every episode needs the same video size"
                         )
-                except (ValueError, OSError, _av().error.FFmpegError) as exc:
+                except (ValueError, OSError, require_av().error.FFmpegError) as exc:
                     if strict:
                         raise
                     self.dropped.append({"episode_index": index, "reason": str(exc)})
@@ -415,11 +370,3 @@ def _read_json(path: Path, lines: bool = False) -> Any:
         return [json.loads(line) for line in text.splitlines() if line.strip()] if lines else json.loads(text)
     except json.JSONDecodeError as exc:
         raise ValueError(f"{path}: not JSON ({exc})") from exc
-
-
-def _av() -> Any:
-    try:
-        import av
-    except ImportError as exc:
-        raise ImportError("decoding LeRobot videos needs PyAV: pip install 'cage[lerobot]' (or av)") from exc
-    return av

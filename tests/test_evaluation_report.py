@@ -78,8 +78,12 @@ def test_a_short_evaluation_writes_every_artifact(
     rows = list(csv.DictReader(io.StringIO((tmp_path / "results.csv").read_text())))
     assert [row["level"] for row in rows] == list(LEVELS)
     assert set(rows[0]) >= {"trials", "reach", "grasp", "drop", "completed", "block_height"}
-    for name in ("results.png", "positions.png", "trajectories.png"):
+    for name in ("results.png", "positions.png", "trajectories.png", "grasp_attempts.png"):
         assert (tmp_path / name).read_bytes().startswith(PNG_MAGIC), name
+    for level in LEVELS:  # every trial's grasp attempt, counted by outcome
+        attempts = [r["grasp_attempt"] for r in results["levels"][level]["records"]]
+        assert all(len(a["offset"]) == 2 and 0 < a["height"] < 0.5 for a in attempts), attempts
+        assert sum(s["trials"] for s in results["levels"][level]["grasp_attempts"].values()) == 2
     assert (tmp_path / "positions.json").read_text() == to_json(positions_document(spec, 2, 0))
     for level in LEVELS:
         video = tmp_path / results["artifacts"]["videos"][level]

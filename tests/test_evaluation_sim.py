@@ -48,6 +48,7 @@ def test_evaluate_in_the_simulator_writes_every_artifact(policy_folder: Path, tm
         "positions.png",
         "trajectories.npz",
         "trajectories.png",
+        "grasp_attempts.png",
     ):
         assert (tmp_path / name).stat().st_size > 0, name
     trajectories = read_trajectories(tmp_path)

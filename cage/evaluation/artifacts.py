@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from cage.evaluation import plots
+from cage.evaluation.grasps import add_grasp_attempts
 from cage.evaluation.media import compose, encode_video
 from cage.evaluation.positions import to_json
 from cage.evaluation.records import Trajectory, TrialRecord, VideoFrame
@@ -19,6 +20,7 @@ from cage.utils import safe_file_name, write_atomic
 
 CONTROL_HZ = 10  # the simulator's control rate (one env.step = 0.1 s)
 TRAJECTORIES, TRAJECTORIES_PLOT = "trajectories.npz", "trajectories.png"
+GRASPS_PLOT = "grasp_attempts.png"
 
 
 def write_report(
@@ -57,6 +59,11 @@ def write_report(
     else:
         (out / TRAJECTORIES).unlink(missing_ok=True)
         (out / TRAJECTORIES_PLOT).unlink(missing_ok=True)
+    if trajectories and add_grasp_attempts(results, trajectories):
+        write_atomic(out / GRASPS_PLOT, plots.plot_grasp_attempts(results))
+        results["artifacts"]["grasp_attempts_plot"] = GRASPS_PLOT
+    else:
+        (out / GRASPS_PLOT).unlink(missing_ok=True)
     write_atomic(out / "results.csv", results_csv(results).encode())
     write_atomic(out / "results.png", plots.plot_results(results))
     write_atomic(out / "results.json", (json.dumps(results, indent=2) + "\n").encode())

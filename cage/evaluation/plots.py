@@ -1,5 +1,5 @@
 """Figures of an evaluation: stage-wise success per level, the map of evaluation positions, every trial's
-path, learning curves, open-loop replays.
+path and grasp, learning curves, open-loop replays.
 
 Built on matplotlib's object-oriented API with the Agg canvas, so nothing touches pyplot's global
 state or needs a display. Each function returns PNG bytes (the caller writes them atomically).
@@ -18,6 +18,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Rectangle
 
 from cage.data.actions import rot6d_to_matrix, rotation_angle
+from cage.evaluation.grasps import attempt_outcome
 from cage.utils import figure_png
 
 STAGE_COLORS = ("#4c72b0", "#dd8452", "#55a868", "#c44e52", "#8172b3")
@@ -149,6 +150,55 @@ def plot_trajectories(results: Mapping[str, Any], trajectories: Mapping[str, Seq
         axes[0][3].plot([], [], color=colors[furthest], label=label)
     axes[0][3].legend(title="furthest stage", fontsize=7, title_fontsize=7, loc="best")
     figure.suptitle(f"{results['task']}: every trial's TCP path ({results['policy']['name']})")
+    return figure_png(figure)
+
+
+ATTEMPT_STYLES = {  # outcome -> (marker, colour, legend label)
+    "grasped": ("o", "#55a868", "grasped (first close)"),
+    "missed": ("x", "#c44e52", "missed (first close)"),
+    "never_closed": ("^", "#9a9a9a", "never closed (came down)"),
+}
+
+
+def plot_grasp_attempts(results: Mapping[str, Any]) -> bytes:
+    """A column per level: where the TCP was, relative to the object's start, when the gripper first
+    closed (a trial that never closed: where it came down), top view in the object's frame above and
+    height below, by outcome (`cage.evaluation.grasps`).
+
+    Args:
+        results: a ``results.json`` document with ``grasp_attempt`` in its records.
+    """
+    levels = [name for name, level in results["levels"].items() if "grasp_attempts" in level]
+    figure = Figure(figsize=(max(6.0, 3.0 * len(levels)), 6.0), layout="constrained")
+    FigureCanvasAgg(figure)
+    axes = figure.subplots(2, len(levels), squeeze=False, height_ratios=(3, 2))
+    for column, level in enumerate(levels):
+        top, side = axes[0][column], axes[1][column]
+        records = [r for r in results["levels"][level]["records"] if r.get("grasp_attempt")]
+        for x, (outcome, (marker, color, label)) in enumerate(ATTEMPT_STYLES.items()):
+            chosen = [r["grasp_attempt"] for r in records if attempt_outcome(r) == outcome]
+            offsets = 100 * np.array([a["offset"] for a in chosen]).reshape(-1, 2)
+            heights = 100 * np.array([a["height"] for a in chosen])
+            top.scatter(offsets[:, 0], offsets[:, 1], marker=marker, color=color, s=22, label=label)
+            spread = np.linspace(-0.25, 0.25, len(heights)) if len(heights) > 1 else np.zeros(len(heights))
+            side.scatter(x + spread, heights, marker=marker, color=color, s=22)
+        counts = results["levels"][level]["grasp_attempts"]
+        top.set_title(
+            f"{level}\n{counts['grasped']['trials']} grasped, {counts['missed']['trials']} missed, "
+            f"{counts['never_closed']['trials']} never closed",
+            fontsize=9,
+        )
+        top.axhline(0, color="k", lw=0.5)
+        top.axvline(0, color="k", lw=0.5)
+        top.set_aspect("equal", adjustable="datalim")
+        top.set_xlabel("along the object's x (cm)")
+        side.set_xticks(range(len(ATTEMPT_STYLES)), [name.replace("_", " ") for name in ATTEMPT_STYLES])
+        for ax in (top, side):
+            ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("along the object's y (cm)")
+    axes[1][0].set_ylabel("TCP height (cm)")
+    axes[0][-1].legend(fontsize=7, loc="best")
+    figure.suptitle(f"{results['task']}: the gripper at each trial's grasp ({results['policy']['name']})")
     return figure_png(figure)
 
 

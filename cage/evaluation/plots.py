@@ -171,7 +171,8 @@ def plot_grasp_attempts(results: Mapping[str, Any]) -> bytes:
     levels = [name for name, level in results["levels"].items() if "grasp_attempts" in level]
     figure = Figure(figsize=(max(6.0, 3.0 * len(levels)), 6.0), layout="constrained")
     FigureCanvasAgg(figure)
-    axes = figure.subplots(2, len(levels), squeeze=False, height_ratios=(3, 2))
+    # Shared scales: levels (or policies) side by side compare at a glance.
+    axes = figure.subplots(2, len(levels), squeeze=False, height_ratios=(3, 2), sharex="row", sharey="row")
     for column, level in enumerate(levels):
         top, side = axes[0][column], axes[1][column]
         records = [r for r in results["levels"][level]["records"] if r.get("grasp_attempt")]
@@ -190,7 +191,7 @@ def plot_grasp_attempts(results: Mapping[str, Any]) -> bytes:
         )
         top.axhline(0, color="k", lw=0.5)
         top.axvline(0, color="k", lw=0.5)
-        top.set_aspect("equal", adjustable="datalim")
+        top.set_aspect("equal", adjustable="box")
         top.set_xlabel("along the object's x (cm)")
         side.set_xticks(range(len(ATTEMPT_STYLES)), [name.replace("_", " ") for name in ATTEMPT_STYLES])
         for ax in (top, side):

@@ -1,9 +1,9 @@
 """Closed-loop evaluation: rollouts in the simulator across generalization levels, and their report.
 
 - `evaluate`: a policy folder x a task x every level of a levels file -> ``results.json`` (stage-wise
-  success per level), CSV, plots, videos, the evaluation positions and every trial's poses and commands
-  (`read_trajectories`); `evaluate_policy`, the same for a policy in memory
-  (`cage.callbacks.ClosedLoopSuccess` evaluates the one being trained).
+  success per level), CSV, plots, videos, the evaluation positions, every trial's poses and commands
+  (`read_trajectories`) and how its grasp went (`cage.evaluation.grasps`); `evaluate_policy`, the same
+  for a policy in memory (`cage.callbacks.ClosedLoopSuccess` evaluates the one being trained).
 - `TemporalEnsemble`: the ACT-style ensemble of overlapping action chunks (shared with the real-robot
   runtime).
 - `generate_positions`: seeded, stratified initial object poses, the same for every policy.

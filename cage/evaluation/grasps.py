@@ -38,11 +38,10 @@ def grasp_attempt(record: Mapping[str, Any], trajectory: Trajectory) -> dict[str
     xy, yaw = np.asarray(start["xy"], dtype=np.float64), float(start.get("yaw", 0.0))
     poses = np.asarray(trajectory.poses[: len(trajectory.commands)], dtype=np.float64)
     closing = np.flatnonzero(np.asarray(trajectory.commands)[:, 9] < CLOSED_WIDTH)
-    relative = poses[:, :2] - xy
-    down = np.flatnonzero(poses[:, 2] <= poses[:, 2].min() + DOWN_MARGIN)[0]  # where it first came down
-    step = int(closing[0]) if len(closing) else int(down)
+    down = np.flatnonzero(poses[:, 2] <= poses[:, 2].min() + DOWN_MARGIN)  # where it first came down
+    step = int(closing[0] if len(closing) else down[0])
+    x, y = poses[step, :2] - xy
     cos, sin = np.cos(yaw), np.sin(yaw)
-    x, y = relative[step]
     offset = [cos * x + sin * y, -sin * x + cos * y]  # in the object's frame
     return {
         "closed_at": step if len(closing) else None,

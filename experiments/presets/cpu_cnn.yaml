@@ -47,8 +47,8 @@ model:
     # Without the prefix the UNet cannot continue the motion it sees instead of reading the images.
     proprio_prefix: false
     unet_down_dims: [64, 128]
-    # perceiver_dropout stays the paper's 0.1. With 0, two training seeds of four placed the gripper about
-    # as precisely as DP, one never learned to reach and one reached nothing at the new background
+    # perceiver_dropout stays the paper's 0.1. With 0, two training seeds of four placed the gripper more
+    # precisely, one never learned to reach and one reached nothing at the new background
     # (docs/learning-on-cpu.md, "No dropout in the perceiver, tried").
     # The batch-16 preset's 1e-3 scaled by sqrt(2) for twice the batch (Adam's square-root rule).
     lr: 1.5e-3

@@ -76,6 +76,38 @@ def test_dropout_is_active_in_training_only():
     assert not torch.allclose(block(x, cond), block(x, cond))
 
 
+def _attended(attn: MultiHeadAttention, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The attention's output before its projection, and the module's output."""
+    seen = []
+    handle = attn.to_out.register_forward_pre_hook(lambda module, args: seen.append(args[0]))
+    out = attn(x)
+    handle.remove()
+    return seen[0], out
+
+
+def test_attention_weight_dropout_is_its_own_knob():
+    torch.manual_seed(0)
+    x = torch.randn(2, 5, 16)
+    # Dropout after the output projection only: the attention is the evaluation's, the output is not.
+    attn = MultiHeadAttention(16, num_heads=4, dropout=0.5, attention_dropout=0.0)
+    evaluated, evaluated_out = _attended(attn.eval(), x)
+    trained, trained_out = _attended(attn.train(), x)
+    torch.testing.assert_close(trained, evaluated)
+    assert not torch.allclose(trained_out, evaluated_out)
+    # On the weights only: the attention changes, the projection passes it on unchanged.
+    attn = MultiHeadAttention(16, num_heads=4, dropout=0.0, attention_dropout=0.5)
+    evaluated, _ = _attended(attn.eval(), x)
+    trained, trained_out = _attended(attn.train(), x)
+    assert not torch.allclose(trained, evaluated)
+    torch.testing.assert_close(trained_out, attn.to_out(trained))
+    # None follows `dropout`, through the block to both of its attentions.
+    block = TransformerBlock(16, 4, cross_attention_dim=8, dropout=0.3)
+    assert block.self_attn.attention_dropout == block.cross_attn.attention_dropout == 0.3
+    block = TransformerBlock(16, 4, cross_attention_dim=8, dropout=0.3, attention_dropout=0.0)
+    assert block.self_attn.attention_dropout == block.cross_attn.attention_dropout == 0.0
+    assert block.self_attn.out_dropout.p == block.ff.dropout.p == 0.3
+
+
 def test_bad_arguments_raise_with_the_value():
     with pytest.raises(ValueError, match="num_heads=3"):
         TransformerBlock(16, num_heads=3)
@@ -83,5 +115,7 @@ def test_bad_arguments_raise_with_the_value():
         TransformerBlock(16, self_attention=False)
     with pytest.raises(ValueError, match="dropout=1.0"):
         TransformerBlock(16, dropout=1.0)
+    with pytest.raises(ValueError, match="attention_dropout=-0.1"):
+        TransformerBlock(16, attention_dropout=-0.1)
     with pytest.raises(ValueError, match="cond"):
         TransformerBlock(16, 4, cross_attention_dim=8)(torch.randn(1, 2, 16))

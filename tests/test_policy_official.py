@@ -255,5 +255,8 @@ def test_the_full_size_official_policy_maps_onto_cage_name_for_name() -> None:
         assert ours.get(name) == tuple(entry["shape"]), key
         mapped[name] = tuple(entry["shape"])
     assert set(mapped) == set(ours)
+    # The official blocks (diffusers' `Attention`) drop after the output projection, not on the weights.
+    block = policy.perceiver.self_blocks[0]
+    assert block.self_attn.attention_dropout == 0.0 and block.self_attn.out_dropout.p == 0.1
     trainable = sum(int(np.prod(e["shape"])) for e in listing.values() if e["trainable"])
     assert trainable == sum(p.numel() for p in policy.parameters() if p.requires_grad) == 115_339_530

@@ -24,9 +24,9 @@ from einops import rearrange
 from torch import nn
 
 
-def _check_dropout(dropout: float) -> None:
+def _check_dropout(dropout: float, name: str = "dropout") -> None:
     if not 0.0 <= dropout < 1.0:
-        raise ValueError(f"dropout must be in [0, 1), got {dropout=}")
+        raise ValueError(f"{name} must be in [0, 1), got {name}={dropout}")
 
 
 class FixedCondition:
@@ -60,18 +60,28 @@ class MultiHeadAttention(nn.Module):
         dim: Width of the query tokens (and of the output).
         num_heads: Number of heads; each head has ``dim // num_heads`` channels.
         context_dim: Width of the key/value tokens for cross-attention; ``None`` means self-attention.
-        dropout: Dropout on the attention weights (training only) and on the output projection.
+        dropout: Dropout on the output projection.
+        attention_dropout: Dropout on the attention weights (training only); ``None`` means ``dropout``.
     """
 
-    def __init__(self, dim: int, num_heads: int = 8, context_dim: int | None = None, dropout: float = 0.0):
+    def __init__(
+        self,
+        dim: int,
+        num_heads: int = 8,
+        context_dim: int | None = None,
+        dropout: float = 0.0,
+        attention_dropout: float | None = None,
+    ):
         super().__init__()
         if dim <= 0 or num_heads <= 0 or dim % num_heads != 0:
             raise ValueError(f"dim must be a positive multiple of num_heads, got {dim=}, {num_heads=}")
         if context_dim is not None and context_dim <= 0:
             raise ValueError(f"context_dim must be positive, got {context_dim=}")
+        attention_dropout = dropout if attention_dropout is None else attention_dropout
         _check_dropout(dropout)
+        _check_dropout(attention_dropout, "attention_dropout")
         self.num_heads = num_heads
-        self.dropout = dropout
+        self.attention_dropout = attention_dropout
         context_dim = dim if context_dim is None else context_dim
         self.to_q = nn.Linear(dim, dim, bias=False)
         self.to_k = nn.Linear(context_dim, dim, bias=False)
@@ -112,7 +122,7 @@ class MultiHeadAttention(nn.Module):
             mask = rearrange(mask, "b n m -> b 1 n m")  # broadcast over heads
         # SDPA applies dropout_p whatever the module's mode, so gate it on self.training.
         out = F.scaled_dot_product_attention(
-            q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0
+            q, k, v, attn_mask=mask, dropout_p=self.attention_dropout if self.training else 0.0
         )
         out = rearrange(out, "b h n d -> b n (h d)")
         return self.out_dropout(self.to_out(out))
@@ -150,9 +160,10 @@ class TransformerBlock(nn.Module):
         cross_attention_dim: Width Dc of the condition tokens; ``None`` builds no cross-attention.
         self_attention: Whether to build the self-attention sub-layer. The perceiver's first block has
             cross-attention only.
-        dropout: Dropout on the attention weights (training only), after each attention's output
-            projection and inside the feed-forward. The official code (diffusers' `Attention`) has no
-            dropout on the attention weights; the paper asks for dropout "on each attention block".
+        dropout: Dropout after each attention's output projection and inside the feed-forward.
+        attention_dropout: Dropout on the attention weights (training only); ``None`` means ``dropout``.
+            The paper asks for dropout "on each attention block"; the official code (diffusers'
+            `Attention`) has none on the attention weights, which ``attention_dropout=0`` matches.
     """
 
     def __init__(
@@ -162,6 +173,7 @@ class TransformerBlock(nn.Module):
         cross_attention_dim: int | None = None,
         self_attention: bool = True,
         dropout: float = 0.1,
+        attention_dropout: float | None = None,
     ):
         super().__init__()
         if not self_attention and cross_attention_dim is None:
@@ -169,11 +181,12 @@ class TransformerBlock(nn.Module):
                 f"a block needs self- or cross-attention, got {self_attention=}, {cross_attention_dim=}"
             )
         self.self_attn_norm = nn.LayerNorm(dim) if self_attention else None
-        self.self_attn = MultiHeadAttention(dim, num_heads, dropout=dropout) if self_attention else None
+        attention = dict(dropout=dropout, attention_dropout=attention_dropout)
+        self.self_attn = MultiHeadAttention(dim, num_heads, **attention) if self_attention else None
         has_cross = cross_attention_dim is not None
         self.cross_attn_norm = nn.LayerNorm(dim) if has_cross else None
         self.cross_attn = (
-            MultiHeadAttention(dim, num_heads, context_dim=cross_attention_dim, dropout=dropout)
+            MultiHeadAttention(dim, num_heads, context_dim=cross_attention_dim, **attention)
             if has_cross
             else None
         )

@@ -26,6 +26,8 @@ class CausalObservationPerceiver(nn.Module):
         num_layers: Causal self-attention blocks after the cross-attention block.
         num_heads: Attention heads per block.
         dropout: Dropout inside every block (0.1 in the paper).
+        attention_dropout: Dropout on the attention weights; ``None`` means ``dropout`` (the official
+            code has none there).
     """
 
     def __init__(
@@ -35,6 +37,7 @@ class CausalObservationPerceiver(nn.Module):
         num_layers: int = 4,
         num_heads: int = 8,
         dropout: float = 0.1,
+        attention_dropout: float | None = None,
     ):
         super().__init__()
         if num_latents <= 0:
@@ -45,11 +48,12 @@ class CausalObservationPerceiver(nn.Module):
         self.dim = dim
         self.latents = nn.Parameter(torch.randn(1, num_latents, dim))  # (1, t, d)
         self.token_norm = nn.LayerNorm(dim)
+        blocks = dict(dropout=dropout, attention_dropout=attention_dropout)
         self.cross_block = TransformerBlock(
-            dim, num_heads, cross_attention_dim=dim, self_attention=False, dropout=dropout
+            dim, num_heads, cross_attention_dim=dim, self_attention=False, **blocks
         )
         self.self_blocks = nn.ModuleList(
-            TransformerBlock(dim, num_heads, dropout=dropout) for _ in range(num_layers)
+            TransformerBlock(dim, num_heads, **blocks) for _ in range(num_layers)
         )
 
     def forward(self, tokens: torch.Tensor) -> torch.Tensor:

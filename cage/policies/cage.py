@@ -84,6 +84,8 @@ class CAGE(DiffusionPolicy):
         perceiver_layers: causal self-attention blocks after the cross-attention block.
         perceiver_heads: attention heads in the perceiver.
         perceiver_dropout: dropout in the perceiver's blocks.
+        perceiver_attention_dropout: dropout on the perceiver's attention weights; None means
+            ``perceiver_dropout`` (the paper's "on each attention block"; the official code has none there).
         unet_down_dims: channel widths of the UNet levels.
         unet_layers_per_block: ResNet (+ attention) layers per UNet level.
         unet_kernel_size: temporal convolution kernel of the UNet (Attn-UNet: 3; DP's FiLM UNet: 5).
@@ -120,6 +122,7 @@ class CAGE(DiffusionPolicy):
         perceiver_layers: int = 4,
         perceiver_heads: int = 8,
         perceiver_dropout: float = 0.1,
+        perceiver_attention_dropout: float | None = None,
         unet_down_dims: Sequence[int] = (256, 512, 1024),
         unet_layers_per_block: int = 2,
         unet_kernel_size: int = 3,
@@ -182,6 +185,7 @@ class CAGE(DiffusionPolicy):
                 num_layers=perceiver_layers,
                 num_heads=perceiver_heads,
                 dropout=perceiver_dropout,
+                attention_dropout=perceiver_attention_dropout,
             )
             num_cond_tokens = obs_horizon
         else:

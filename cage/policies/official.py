@@ -127,6 +127,7 @@ def cage_arguments(config: Mapping[str, Any], backbone: str) -> dict[str, Any]:
         perceiver_layers=int(perceiver.get("layers", 1)),
         perceiver_heads=OFFICIAL_PERCEIVER_HEADS,
         perceiver_dropout=float(perceiver.get("dropout", 0.0)),
+        perceiver_attention_dropout=0.0,  # diffusers' `Attention` drops only after its output projection
         unet_down_dims=[int(d) for d in params["down_dims"]],
         unet_layers_per_block=int(params.get("layers_per_block", 1)),
         unet_kernel_size=int(params.get("conv_kernel_size", 3)),

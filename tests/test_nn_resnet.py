@@ -74,3 +74,22 @@ def test_keypoint_cnn_keeps_a_quarter_of_the_input_side_and_trains() -> None:
         conv_trunk((8,))
     with pytest.raises(ValueError, match="out_dim=5"):
         ConvNetEncoder(["fixed"], channels=(8, 8), out_dim=5)
+
+
+def test_keypoint_tokens_are_each_keypoints_own_projection() -> None:
+    images = {c: torch.randint(0, 255, (2, 3, 3, 32, 32), dtype=torch.uint8) for c in ("fixed", "in_hand")}
+    torch.manual_seed(0)
+    per_frame = ConvNetEncoder(["fixed", "in_hand"], channels=(8, 16), out_dim=12)
+    torch.manual_seed(0)  # the same trunks and poolers: they are built before the keypoint projections
+    per_keypoint = ConvNetEncoder(["fixed", "in_hand"], channels=(8, 16), out_dim=12, keypoint_tokens=True)
+    assert per_keypoint.tokens_per_frame == 6 and per_frame.tokens_per_frame == 1
+    keypoints, tokens = per_frame(images), per_keypoint(images)
+    assert tokens.shape == (2, 2, 3, 6, 12)  # (b, n, t, k, d)
+    for index, camera in enumerate(per_keypoint.cameras):
+        projection = per_keypoint.keypoint_tokens[camera]
+        for k in range(6):
+            xy = keypoints[:, index, :, 0, 2 * k : 2 * k + 2]  # (b, t, 2)
+            expected = xy @ projection.weight[k] + projection.bias[k]
+            torch.testing.assert_close(tokens[:, index, :, k], expected)
+    tokens.square().sum().backward()
+    assert all(p.grad is not None for p in per_keypoint.parameters())

@@ -15,7 +15,7 @@ from cage import constants as K
 from cage.data.actions import matrix_to_pose10
 from cage.deploy.runtime import warm_up
 from cage.nn.unet_blocks import ConditionalResidualBlock1D
-from cage.policies import DP, DiffusionPolicy, RISELite
+from cage.policies import CAGE, DP, DiffusionPolicy, RISELite
 from tests.test_policy_baselines import TINY_RISE, rise_batch
 from tests.test_policy_cage import tiny_cage
 
@@ -70,6 +70,23 @@ def test_cached_cage_predicts_the_plain_actions_and_encodes_each_frame_once(merg
     assert not calls  # never the whole-window encoder call
     cached.reset()
     assert len(cached.token_cache._tokens) == 0
+
+
+def test_cached_keypoint_tokens_predict_the_plain_actions() -> None:
+    """The CNN's token per keypoint: L = D / 2 tokens a frame go through the cache as DINOv2's patches do."""
+    torch.manual_seed(0)
+    policy = CAGE(encoder="cnn", cnn_channels=(8, 8), cnn_keypoint_tokens=True, token_dim=16,
+                  obs_horizon=2, action_horizon=4, image_size=28, resize_size=32, perceiver_layers=1,
+                  perceiver_heads=2, unet_down_dims=(16, 32), unet_heads=2, unet_step_embed_dim=16,
+                  num_inference_steps=3)  # fmt: skip
+    cached, plain = cached_and_plain(policy)
+    for obs in sliding_windows(policy, steps=5, interval=1):
+        noise = torch.randn(2, policy.action_horizon, 10)
+        assert torch.allclose(cached.predict_action(obs, noise=noise), plain.predict_action(obs, noise=noise),
+                              atol=1e-4)  # fmt: skip
+    assert cached.token_cache.misses == 5 * 2 * 2
+    batch = {K.IMAGES: {c: torch.zeros(1, 2, 3, 28, 28, dtype=torch.uint8) for c in policy.cameras}}
+    assert policy.image_tokens(batch[K.IMAGES]).shape == (1, 2, 2, 8, 16)  # (b, n, t, k, d)
 
 
 def test_unmerged_encoder_takes_every_camera_in_one_call() -> None:

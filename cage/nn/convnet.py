@@ -45,16 +45,21 @@ def conv_trunk(channels: Sequence[int] = (32, 64, 64, 64)) -> nn.Sequential:
 
 
 class ConvNetEncoder(KeypointEncoder):
-    """One small CNN (`conv_trunk`) + SpatialSoftmax per camera, one feature vector per frame.
+    """One small CNN (`conv_trunk`) + SpatialSoftmax per camera: a token per frame, or per keypoint.
 
     Args:
         cameras: Camera names, in the order of the output's camera axis.
         channels: widths of the trunk's layers.
-        out_dim: Feature width D per frame, 2 x the keypoints.
+        out_dim: Token width D; D / 2 keypoints.
+        keypoint_tokens: one token per keypoint instead of one per frame (`KeypointEncoder`).
     """
 
     def __init__(
-        self, cameras: Sequence[str], channels: Sequence[int] = (32, 64, 64, 64), out_dim: int = 128
+        self,
+        cameras: Sequence[str],
+        channels: Sequence[int] = (32, 64, 64, 64),
+        out_dim: int = 128,
+        keypoint_tokens: bool = False,
     ) -> None:
         channels = tuple(channels)
-        super().__init__(cameras, lambda: conv_trunk(channels), out_dim)
+        super().__init__(cameras, lambda: conv_trunk(channels), out_dim, keypoint_tokens)

@@ -76,16 +76,46 @@ class SpatialSoftmax(nn.Module):
         return rearrange(expected, "n k xy -> n (k xy)").to(features.dtype)
 
 
+class KeypointTokens(nn.Module):
+    """K keypoints' (x, y) -> K tokens: a Linear(2 -> D) of its own for each keypoint.
+
+    Args:
+        num_keypoints: K.
+        dim: Token width D.
+    """
+
+    def __init__(self, num_keypoints: int, dim: int):
+        super().__init__()
+        bound = 2**-0.5  # nn.Linear's default init for 2 inputs
+        self.weight = nn.Parameter(torch.empty(num_keypoints, 2, dim).uniform_(-bound, bound))
+        self.bias = nn.Parameter(torch.empty(num_keypoints, dim).uniform_(-bound, bound))
+
+    def forward(self, keypoints: torch.Tensor) -> torch.Tensor:
+        """(F, 2K) coordinates, ordered (x_1, y_1, x_2, ...) -> (F, K, D) tokens."""
+        xy = rearrange(keypoints, "f (k xy) -> f k xy", xy=2)
+        return torch.einsum("fkc,kcd->fkd", xy, self.weight) + self.bias
+
+
 class KeypointEncoder(nn.Module):
-    """One convolutional trunk + SpatialSoftmax per camera, one feature vector per frame.
+    """One convolutional trunk + SpatialSoftmax per camera: one token per frame (its 2K coordinates), or
+    one per keypoint.
 
     Args:
         cameras: Camera names, in the order of the output's camera axis.
         make_trunk: builds one camera's trunk, (N, 3, H, W) -> (N, C, h, w), with ``out_channels`` = C.
-        out_dim: Feature width D per frame, 2 x the keypoints.
+        out_dim: Token width D; the pooler finds K = D / 2 keypoints.
+        keypoint_tokens: one token per keypoint (`KeypointTokens`, L = K) instead of one per frame (L = 1),
+            so that an attention over the tokens can weigh each keypoint on its own, as the perceiver
+            weighs DINOv2's patches.
     """
 
-    def __init__(self, cameras: Sequence[str], make_trunk: Callable[[], nn.Module], out_dim: int):
+    def __init__(
+        self,
+        cameras: Sequence[str],
+        make_trunk: Callable[[], nn.Module],
+        out_dim: int,
+        keypoint_tokens: bool = False,
+    ):
         super().__init__()
         cameras = tuple(cameras)
         if not cameras or len(set(cameras)) != len(cameras):
@@ -94,9 +124,15 @@ class KeypointEncoder(nn.Module):
             raise ValueError(f"out_dim must be even (2 coordinates per keypoint), got {out_dim=}")
         self.cameras = cameras
         self.out_dim = out_dim
+        self.tokens_per_frame = out_dim // 2 if keypoint_tokens else 1
         self.trunks = nn.ModuleDict({camera: make_trunk() for camera in cameras})
         channels = self.trunks[cameras[0]].out_channels
         self.poolers = nn.ModuleDict({camera: SpatialSoftmax(channels, out_dim // 2) for camera in cameras})
+        self.keypoint_tokens = (
+            nn.ModuleDict({camera: KeypointTokens(out_dim // 2, out_dim) for camera in cameras})
+            if keypoint_tokens
+            else None
+        )
         mean = torch.tensor(IMAGENET_MEAN, dtype=torch.float32)
         std = torch.tensor(IMAGENET_STD, dtype=torch.float32)
         self.register_buffer("image_mean", rearrange(mean, "c -> 1 c 1 1"), persistent=False)
@@ -110,7 +146,8 @@ class KeypointEncoder(nn.Module):
                 with the same (B, T).
 
         Returns:
-            (B, N_cam, T, 1, out_dim): one token per camera and frame, cameras in ``self.cameras`` order.
+            (B, N_cam, T, L, out_dim): L = ``tokens_per_frame`` tokens per camera and frame, cameras in
+            ``self.cameras`` order.
         """
         missing = [camera for camera in self.cameras if camera not in images]
         if missing:
@@ -122,16 +159,19 @@ class KeypointEncoder(nn.Module):
         frames = {camera: rearrange(images[camera], "b t c h w -> (b t) c h w") for camera in self.cameras}
         tokens = self.encode_frames(frames)
         return torch.stack(
-            [rearrange(tokens[camera], "(b t) 1 d -> b t 1 d", b=first[0]) for camera in self.cameras], dim=1
-        )  # (b, n, t, 1, d)
+            [rearrange(tokens[camera], "(b t) l d -> b t l d", b=first[0]) for camera in self.cameras], dim=1
+        )  # (b, n, t, l, d)
 
     def encode_frames(self, frames: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """camera -> uint8 (F, 3, S, S) frames, any of the cameras -> camera -> (F, 1, out_dim) tokens."""
+        """camera -> uint8 (F, 3, S, S) frames, any of the cameras -> camera -> (F, L, out_dim) tokens."""
         tokens = {}
         for camera, camera_frames in frames.items():
             pixels = (camera_frames.to(self.image_mean.dtype) / 255.0 - self.image_mean) / self.image_std
-            features = self.poolers[camera](self.trunks[camera](pixels))  # (f, d)
-            tokens[camera] = rearrange(features, "f d -> f 1 d")
+            keypoints = self.poolers[camera](self.trunks[camera](pixels))  # (f, 2k)
+            if self.keypoint_tokens is None:
+                tokens[camera] = rearrange(keypoints, "f d -> f 1 d")
+            else:
+                tokens[camera] = self.keypoint_tokens[camera](keypoints)  # (f, k, d)
         return tokens
 
 

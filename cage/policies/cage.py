@@ -81,6 +81,8 @@ class CAGE(DiffusionPolicy):
             full size on CPU: 1/3 of the activation memory for 1.4x the step time, benchmarks/train_step.py).
         resnet: ResNet of the "resnet" encoder ("resnet18" / "resnet34" / "resnet50"; DP in CAGE: 50).
         cnn_channels: layer widths of the "cnn" encoder.
+        cnn_keypoint_tokens: the "cnn" encoder gives the perceiver a token per keypoint (token_dim / 2 of
+            them per frame), not one per frame.
         perceiver_layers: causal self-attention blocks after the cross-attention block.
         perceiver_heads: attention heads in the perceiver.
         perceiver_dropout: dropout in the perceiver's blocks.
@@ -119,6 +121,7 @@ class CAGE(DiffusionPolicy):
         gradient_checkpointing: bool = False,
         resnet: ResNetName = "resnet50",
         cnn_channels: Sequence[int] = (32, 64, 64, 64),
+        cnn_keypoint_tokens: bool = False,
         perceiver_layers: int = 4,
         perceiver_heads: int = 8,
         perceiver_dropout: float = 0.1,
@@ -152,7 +155,8 @@ class CAGE(DiffusionPolicy):
         self.uses_dinov2 = encoder == "dinov2"
         self.proprio_prefix = proprio_prefix
         # 1. Image encoder: one frozen DINOv2 shared by the cameras with one LoRA adapter per camera
-        #    (B, N, T_o, 256, D); or one ResNet or small CNN per camera, from scratch (B, N, T_o, 1, D).
+        #    (B, N, T_o, 256, D); or one ResNet or small CNN per camera, from scratch (B, N, T_o, 1, D), the
+        #    CNN's optionally a token per keypoint (B, N, T_o, D / 2, D).
         if self.uses_dinov2:
             self.encoder = DINOv2Encoder(
                 cameras=self.cameras,
@@ -168,7 +172,9 @@ class CAGE(DiffusionPolicy):
         elif encoder == "resnet":
             self.encoder = ResNetEncoder(self.cameras, resnet=resnet, out_dim=token_dim)
         else:
-            self.encoder = ConvNetEncoder(self.cameras, channels=cnn_channels, out_dim=token_dim)
+            self.encoder = ConvNetEncoder(
+                self.cameras, channels=cnn_channels, out_dim=token_dim, keypoint_tokens=cnn_keypoint_tokens
+            )
         # Learnable, initialised as in the official code: sinusoidal over time, zeros per camera.
         self.obs_time_embedding = nn.Parameter(
             timestep_embedding(torch.arange(obs_horizon), token_dim)[None, None, :, None, :]

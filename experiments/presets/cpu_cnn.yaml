@@ -49,6 +49,7 @@ model:
     unet_down_dims: [64, 128]
     # perceiver_dropout stays the paper's 0.1. With 0, two training seeds of four placed the gripper more
     # precisely, one never learned to reach and one reached nothing at the new background
-    # (docs/learning-on-cpu.md, "No dropout in the perceiver, tried").
+    # (docs/learning-on-cpu.md, "No dropout in the perceiver, tried"). With perceiver_attention_dropout: 0.0
+    # alone, make demo missed its goal (L0 0.80 / 0.60 / 0.53) where another seed did best of all.
     # The batch-16 preset's 1e-3 scaled by sqrt(2) for twice the batch (Adam's square-root rule).
     lr: 1.5e-3

@@ -253,9 +253,13 @@ def camera_layout(episode: Episode) -> dict[str, dict[str, Any]]:
     return layout
 
 
-def layout_difference(layout: dict[str, dict[str, Any]], first: dict[str, dict[str, Any]]) -> str | None:
+def layout_difference(
+    layout: dict[str, dict[str, Any]], first: dict[str, dict[str, Any]] | None
+) -> str | None:
     """What differs between two `camera_layout` results, in words ("fixed.height is 480, not 720; ...");
-    None if nothing."""
+    None if nothing, or if there is no ``first`` to differ from."""
+    if first is None:
+        return None
     if set(layout) != set(first):
         return f"cameras are {sorted(layout)}, not {sorted(first)}"
     changes = [

@@ -133,7 +133,7 @@ def convert_folder(
             try:
                 episode = read_episode_folder(folder, cameras, fps)
                 layout = camera_layout(episode)
-                difference = None if first is None else layout_difference(layout, first)
+                difference = layout_difference(layout, first)
                 if difference:  # write_shards would refuse it, naming neither folder
                     raise FolderEpisodeError(
                         f"{folder}: cameras differ from the first kept episode's ({kept[0]}): {difference}; "

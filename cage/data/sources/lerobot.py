@@ -152,7 +152,7 @@ class LeRobotSource:
                 try:
                     episode = self.episode(index)
                     layout = camera_layout(episode)
-                    difference = None if first is None else layout_difference(layout, first)
+                    difference = layout_difference(layout, first)
                     if difference:  # write_shards would refuse it, naming neither episode
                         raise LeRobotEpisodeError(
                             f"{self.root} episode {index}: cameras differ from the first kept episode's "

@@ -183,7 +183,7 @@ def convert_rh20t(
         ):
             if episode is not None:
                 layout = camera_layout(episode)
-                difference = None if first is None else layout_difference(layout, first)
+                difference = layout_difference(layout, first)
                 if difference:  # write_shards would refuse it, naming neither demo
                     first_demo, episode = kept[0]["demo"], None
                     reason = f"{demo}: cameras differ from the first kept demo's ({first_demo}): {difference}"

@@ -56,6 +56,18 @@ def test_evaluate_in_the_simulator_writes_every_artifact(policy_folder: Path, tm
         for record, trajectory in zip(results["levels"][level]["records"], trajectories[level], strict=True):
             assert trajectory.commands.shape == (record["steps"], 10)
             np.testing.assert_allclose(trajectory.poses[0, :3], HOME_POSITION, atol=1e-3)
+    # The expert's paths from the same positions, in full (not cut at max_steps): it closes on the block.
+    assert results["artifacts"]["expert_trajectories"] == "expert_trajectories.npz"
+    experts = read_trajectories(tmp_path / "expert_trajectories.npz")
+    positions = json.loads((tmp_path / "positions.json").read_text())["positions"]
+    for level in levels:
+        for expert, position in zip(experts[level], positions, strict=True):
+            np.testing.assert_allclose(expert.poses[0, :3], HOME_POSITION, atol=1e-3)
+            closed = int(np.argmax(expert.commands[:, 9] < 0.01))
+            assert closed > 6 and len(expert.commands) > closed
+            block = np.asarray(position["objects"]["block"]["xy"])
+            assert np.linalg.norm(expert.poses[closed, :2] - block) < 0.015
+    np.testing.assert_allclose(experts[levels[0]][0].poses, experts[levels[1]][0].poses)  # a background
 
     # The report is not replaced unless asked for (checked before the policy loads); replaced, the
     # earlier report's videos of levels not run again go with it.

@@ -20,6 +20,7 @@ from cage.utils import safe_file_name, write_atomic
 
 CONTROL_HZ = 10  # the simulator's control rate (one env.step = 0.1 s)
 TRAJECTORIES, TRAJECTORIES_PLOT = "trajectories.npz", "trajectories.png"
+EXPERT_TRAJECTORIES = "expert_trajectories.npz"
 GRASPS_PLOT = "grasp_attempts.png"
 
 
@@ -29,12 +30,14 @@ def write_report(
     positions: Mapping[str, Any] | None,
     videos: Mapping[str, tuple[bytes, str]],
     trajectories: Mapping[str, Sequence[Trajectory]] | None = None,
+    references: Mapping[str, Sequence[Trajectory]] | None = None,
 ) -> None:
     """Write every artifact atomically, ``results.json`` last (its presence means a complete report).
 
     ``trajectories`` (level -> one per trial, in trial order) become ``trajectories.npz``
-    (`trajectories_npz`) and ``trajectories.png`` (`plots.plot_trajectories`); without them a replaced
-    report's files are removed.
+    (`trajectories_npz`) and ``trajectories.png`` (`plots.plot_trajectories`), ``references`` (the same
+    for the expert from each trial's position) ``expert_trajectories.npz`` and the plot's reference
+    lines; without them a replaced report's files are removed.
     """
     out.mkdir(parents=True, exist_ok=True)
     written = {f"videos/{safe_file_name(level)}{suffix}" for level, (_, suffix) in videos.items()}
@@ -52,9 +55,15 @@ def write_report(
     else:  # an operator-scored evaluation without a positions file
         for key in ("positions", "positions_plot"):
             results["artifacts"].pop(key)
+    references = references if trajectories else None
+    if references:
+        write_atomic(out / EXPERT_TRAJECTORIES, trajectories_npz(references))
+        results["artifacts"]["expert_trajectories"] = EXPERT_TRAJECTORIES
+    else:
+        (out / EXPERT_TRAJECTORIES).unlink(missing_ok=True)
     if trajectories:
         write_atomic(out / TRAJECTORIES, trajectories_npz(trajectories))
-        write_atomic(out / TRAJECTORIES_PLOT, plots.plot_trajectories(results, trajectories))
+        write_atomic(out / TRAJECTORIES_PLOT, plots.plot_trajectories(results, trajectories, references))
         results["artifacts"] |= {"trajectories": TRAJECTORIES, "trajectories_plot": TRAJECTORIES_PLOT}
     else:
         (out / TRAJECTORIES).unlink(missing_ok=True)

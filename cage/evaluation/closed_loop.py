@@ -10,7 +10,9 @@ writes into ``out``:
 - ``results.csv``: one row per level (stage success rates, completions, task extras);
 - ``results.png``: stage-wise success per level (plus task completion for tasks with extras);
 - ``positions.json`` and ``positions.png``: the evaluation positions and their map;
-- ``videos/<level>.mp4`` or ``.gif``: the first trial of every level, all cameras side by side.
+- ``videos/<level>.mp4`` or ``.gif``: the first trial of every level, all cameras side by side;
+- ``trajectories.npz`` and ``trajectories.png``: every trial's TCP path, drawn over what the task's
+  scripted expert does from the same positions (``expert_trajectories.npz``) where the simulator has one.
 
 Every file is written under a temporary name and renamed, and only after all rollouts are done: an
 evaluation that fails leaves ``out`` as it was.
@@ -38,7 +40,7 @@ from cage.evaluation.artifacts import level_video, write_report
 from cage.evaluation.control import Policy, PostProcess
 from cage.evaluation.positions import check_positions, load_positions, positions_document
 from cage.evaluation.recorded import RecordedFrames, recorded_image_size
-from cage.evaluation.records import TrialRecord
+from cage.evaluation.records import Trajectory, TrialRecord
 from cage.evaluation.report import EvaluationSpec, build_results
 from cage.evaluation.rollout import Env, RolloutConfig, rollout_batch
 from cage.utils import progress_bar, refuse_to_replace, software_versions
@@ -219,9 +221,17 @@ class _SimSetup:
             env = self.sim.TabletopEnv(task=self.task, level=level, image_size=size, seed=seed)
             return env if quality is None else RecordedFrames(env, quality)
 
+        def expert_reference(level: Any, position: Mapping[str, Any]) -> Trajectory:
+            env = self.sim.TabletopEnv(task=self.task, level=level, image_size=size, seed=seed)
+            try:
+                return Trajectory(*self.sim.expert_path(env, position))
+            finally:
+                env.close()
+
         return run_evaluation(
             policy, self.spec, self.level_table, make_env, out, trials=trials, seed=seed, config=self.config,
             video=video, batch_size=batch_size, positions=self.layouts,
+            reference=expert_reference if hasattr(self.sim, "expert_path") else None,
             settings={
                 "simulator_revision": SIMULATOR_REVISION,
                 "levels_file": self.levels_file, "image_size": size, "jpeg_quality": quality,
@@ -246,6 +256,7 @@ def run_evaluation(
     settings: Mapping[str, Any] | None = None,
     policy_info: Mapping[str, Any] | None = None,
     positions: Mapping[str, Any] | None = None,
+    reference: Callable[[Any, Mapping[str, Any]], Trajectory] | None = None,
 ) -> dict[str, Any]:
     """`evaluate` for a policy object and any environment factory (what `evaluate` wires to cage.sim).
 
@@ -265,6 +276,8 @@ def run_evaluation(
         policy_info: extra entries for the results' ``policy`` (e.g. its folder).
         positions: a positions document of at least ``trials`` layouts (default: seeded ones,
             `positions_document`).
+        reference: (level, position) -> what a reference (the task's scripted expert) does from that
+            position, drawn under each level's trials in ``trajectories.png``; None draws none.
 
     Returns:
         The ``results.json`` document.
@@ -313,6 +326,12 @@ def run_evaluation(
                         videos[name] = level_video(frames, name, record, config.video_stride)
                 bar.set_postfix(level=name, success=sum(r.success for r in records[name]))
     wall_s = time.perf_counter() - start
+    references = None
+    if reference is not None:  # after the timing: the reference is not the policy's evaluation
+        references = {
+            name: [reference(level, positions["positions"][i]) for i in range(trials)]
+            for name, level in levels.items()
+        }
 
     settings = {"batch_size": batch_size, **(settings or {}), "software": software_versions()}
     results = build_results(
@@ -321,7 +340,7 @@ def run_evaluation(
         policy_info=policy_info, postprocess=postprocess,
     )  # fmt: skip
     trajectories = {name: [r.trajectory for r in level_records] for name, level_records in records.items()}
-    write_report(out, results, positions, videos, trajectories)
+    write_report(out, results, positions, videos, trajectories, references)
     return results
 
 

@@ -114,13 +114,22 @@ def plot_positions(document: Mapping[str, Any]) -> bytes:
     return figure_png(figure)
 
 
-def plot_trajectories(results: Mapping[str, Any], trajectories: Mapping[str, Sequence[Any]]) -> bytes:
+REFERENCE_STYLE = {"color": "black", "lw": 0.6, "alpha": 0.45, "ls": "--"}  # the expert's paths
+
+
+def plot_trajectories(
+    results: Mapping[str, Any],
+    trajectories: Mapping[str, Sequence[Any]],
+    references: Mapping[str, Sequence[Any]] | None = None,
+) -> bytes:
     """Every trial's observed TCP path, a row per level: the top view, the height, the rotation from the
-    start pose and the gripper width over control steps, coloured by the furthest stage the trial reached.
+    start pose and the gripper width over control steps, coloured by the furthest stage the trial reached,
+    over the reference's paths (thin, black, dashed) where there are any.
 
     Args:
         results: the evaluation's ``results.json`` content (its stages and per-level records).
         trajectories: level -> one `Trajectory` per record, in trial order.
+        references: level -> one `Trajectory` per record: what the task's expert does from its position.
     """
     stages, levels = list(results["stages"]), [level for level in results["levels"] if level in trajectories]
     colors = ["#9a9a9a", *(_color(i) for i in range(len(stages)))]  # reached nothing, then each stage
@@ -129,6 +138,12 @@ def plot_trajectories(results: Mapping[str, Any], trajectories: Mapping[str, Seq
     axes = figure.subplots(len(levels), 4, squeeze=False)
     for row, level in zip(axes, levels, strict=True):
         records = results["levels"][level]["records"]
+        for reference in (references or {}).get(level, []):
+            poses, steps = np.asarray(reference.poses), np.arange(len(reference.poses))
+            row[0].plot(poses[:, 0], poses[:, 1], **REFERENCE_STYLE)
+            row[1].plot(steps, poses[:, 2], **REFERENCE_STYLE)
+            row[2].plot(steps, np.degrees(_angle_from_start(poses[:, 3:9])), **REFERENCE_STYLE)
+            row[3].plot(steps, poses[:, 9], **REFERENCE_STYLE)
         for record, trajectory in zip(records, trajectories[level], strict=True):
             furthest = max((i + 1 for i, s in enumerate(stages) if record["stages"].get(s)), default=0)
             poses, style = np.asarray(trajectory.poses), {"color": colors[furthest], "lw": 0.9, "alpha": 0.8}
@@ -148,6 +163,8 @@ def plot_trajectories(results: Mapping[str, Any], trajectories: Mapping[str, Seq
         ax.set_xlabel("control step")
     for furthest, label in enumerate(["reached nothing", *stages]):
         axes[0][3].plot([], [], color=colors[furthest], label=label)
+    if references:
+        axes[0][3].plot([], [], **REFERENCE_STYLE, label="expert, same start")
     axes[0][3].legend(title="furthest stage", fontsize=7, title_fontsize=7, loc="best")
     figure.suptitle(f"{results['task']}: every trial's TCP path ({results['policy']['name']})")
     return figure_png(figure)

@@ -13,7 +13,18 @@ from cage.sim.render import select_gl_backend
 select_gl_backend()
 
 from cage.sim.env import CAMERAS, TabletopEnv  # noqa: E402  (the backend must be chosen first)
+from cage.sim.experts import expert_path  # noqa: E402
 from cage.sim.levels import Level, load_levels  # noqa: E402
 from cage.sim.tasks import TASKS, TaskSpec, sample_init, task_spec  # noqa: E402
 
-__all__ = ["CAMERAS", "TASKS", "Level", "TabletopEnv", "TaskSpec", "load_levels", "sample_init", "task_spec"]
+__all__ = [
+    "CAMERAS",
+    "TASKS",
+    "Level",
+    "TabletopEnv",
+    "TaskSpec",
+    "expert_path",
+    "load_levels",
+    "sample_init",
+    "task_spec",
+]

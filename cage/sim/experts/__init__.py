@@ -29,4 +29,21 @@ def seeded_rollout(env: TabletopEnv, seed: int) -> Rollout:
     return run_expert(env, make_expert(env, rng), init)
 
 
-__all__ = ["EXPERTS", "Rollout", "ScriptedExpert", "Waypoint", "make_expert", "run_expert", "seeded_rollout"]
+def expert_path(env: TabletopEnv, init: dict, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """What the expert does from ``init`` (its variations drawn from ``seed``): float32 (T, 10) measured TCP
+    poses and widths before each of its commands, and the (T - 1, 10) commands between them."""
+    rollout = run_expert(env, make_expert(env, np.random.default_rng(seed)), init)
+    poses = np.stack([observation["proprio"] for observation in rollout.observations]).astype(np.float32)
+    return poses, rollout.actions[:-1].astype(np.float32)
+
+
+__all__ = [
+    "EXPERTS",
+    "Rollout",
+    "ScriptedExpert",
+    "Waypoint",
+    "expert_path",
+    "make_expert",
+    "run_expert",
+    "seeded_rollout",
+]

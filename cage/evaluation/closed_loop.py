@@ -328,10 +328,12 @@ def run_evaluation(
     wall_s = time.perf_counter() - start
     references = None
     if reference is not None:  # after the timing: the reference is not the policy's evaluation
-        references = {
-            name: [reference(level, positions["positions"][i]) for i in range(trials)]
-            for name, level in levels.items()
-        }
+        with progress_bar(total=total, desc="expert paths for trajectories.png", unit="trial") as bar:
+            references = {name: [] for name in levels}
+            for name, level in levels.items():
+                for i in range(trials):
+                    references[name].append(reference(level, positions["positions"][i]))
+                    bar.update()
 
     settings = {"batch_size": batch_size, **(settings or {}), "software": software_versions()}
     results = build_results(

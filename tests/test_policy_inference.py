@@ -46,6 +46,17 @@ def cached_and_plain(policy: DiffusionPolicy, **prepare) -> tuple[DiffusionPolic
     return cached, plain
 
 
+def cached_predicts_the_plain_actions(policy: DiffusionPolicy, steps: int, interval: int) -> DiffusionPolicy:
+    """Asserts that the cached copy of ``policy`` predicts the plain copy's actions along sliding windows
+    (to 1e-4: the float rounding of encoding frames one at a time or all at once); returns the cached."""
+    cached, plain = cached_and_plain(policy)
+    for obs in sliding_windows(policy, steps, interval):
+        noise = torch.randn(2, policy.action_horizon, 10)
+        assert torch.allclose(cached.predict_action(obs, noise=noise), plain.predict_action(obs, noise=noise),
+                              atol=1e-4)  # fmt: skip
+    return cached
+
+
 @pytest.mark.parametrize("merge_lora", [True, False])
 def test_cached_cage_predicts_the_plain_actions_and_encodes_each_frame_once(merge_lora: bool) -> None:
     torch.manual_seed(0)
@@ -79,11 +90,7 @@ def test_cached_keypoint_tokens_predict_the_plain_actions() -> None:
                   obs_horizon=2, action_horizon=4, image_size=28, resize_size=32, perceiver_layers=1,
                   perceiver_heads=2, unet_down_dims=(16, 32), unet_heads=2, unet_step_embed_dim=16,
                   num_inference_steps=3)  # fmt: skip
-    cached, plain = cached_and_plain(policy)
-    for obs in sliding_windows(policy, steps=5, interval=1):
-        noise = torch.randn(2, policy.action_horizon, 10)
-        assert torch.allclose(cached.predict_action(obs, noise=noise), plain.predict_action(obs, noise=noise),
-                              atol=1e-4)  # fmt: skip
+    cached = cached_predicts_the_plain_actions(policy, steps=5, interval=1)
     assert cached.token_cache.misses == 5 * 2 * 2
     batch = {K.IMAGES: {c: torch.zeros(1, 2, 3, 28, 28, dtype=torch.uint8) for c in policy.cameras}}
     assert policy.image_tokens(batch[K.IMAGES]).shape == (1, 2, 2, 8, 16)  # (b, n, t, k, d)
@@ -111,11 +118,7 @@ def test_unmerged_encoder_takes_every_camera_in_one_call() -> None:
 def test_cached_dp_predicts_the_plain_actions() -> None:
     torch.manual_seed(0)
     policy = tiny_dp()
-    cached, plain = cached_and_plain(policy)
-    for obs in sliding_windows(policy, steps=6, interval=2):
-        noise = torch.randn(2, policy.action_horizon, 10)
-        assert torch.allclose(cached.predict_action(obs, noise=noise), plain.predict_action(obs, noise=noise),
-                              atol=1e-4)  # fmt: skip
+    cached = cached_predicts_the_plain_actions(policy, steps=6, interval=2)
     # T_o = 2, a prediction every 2nd step: windows (0, 0), (1, 2), (3, 4); five frames encoded per camera
     # and episode, the first window's repeated frame served once from the cache.
     assert cached.token_cache.misses == 5 * 2 * 2

@@ -222,7 +222,8 @@ class _SimSetup:
             return env if quality is None else RecordedFrames(env, quality)
 
         def expert_reference(level: Any, position: Mapping[str, Any]) -> Trajectory:
-            env = self.sim.TabletopEnv(task=self.task, level=level, image_size=size, seed=seed)
+            # The expert acts on the simulator's state, not on the images: the smallest frames do.
+            env = self.sim.TabletopEnv(task=self.task, level=level, image_size=16, seed=seed)
             try:
                 return Trajectory(*self.sim.expert_path(env, position))
             finally:

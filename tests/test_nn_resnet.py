@@ -82,7 +82,6 @@ def test_keypoint_tokens_are_each_keypoints_own_projection() -> None:
     per_frame = ConvNetEncoder(["fixed", "in_hand"], channels=(8, 16), out_dim=12)
     torch.manual_seed(0)  # the same trunks and poolers: they are built before the keypoint projections
     per_keypoint = ConvNetEncoder(["fixed", "in_hand"], channels=(8, 16), out_dim=12, keypoint_tokens=True)
-    assert per_keypoint.tokens_per_frame == 6 and per_frame.tokens_per_frame == 1
     keypoints, tokens = per_frame(images), per_keypoint(images)
     assert tokens.shape == (2, 2, 3, 6, 12)  # (b, n, t, k, d)
     for index, camera in enumerate(per_keypoint.cameras):

@@ -221,11 +221,12 @@ class _SimSetup:
             env = self.sim.TabletopEnv(task=self.task, level=level, image_size=size, seed=seed)
             return env if quality is None else RecordedFrames(env, quality)
 
-        def expert_reference(level: Any, position: Mapping[str, Any]) -> Trajectory:
-            # The expert acts on the simulator's state, not on the images: the smallest frames do.
+        def expert_reference(level: Any, positions: Sequence[Mapping[str, Any]]) -> list[Trajectory]:
+            # One env for the level's trials (each path starts with a reset); the expert acts on the
+            # simulator's state, not on the images: the smallest frames do.
             env = self.sim.TabletopEnv(task=self.task, level=level, image_size=16, seed=seed)
             try:
-                return Trajectory(*self.sim.expert_path(env, position))
+                return [Trajectory(*self.sim.expert_path(env, position)) for position in positions]
             finally:
                 env.close()
 
@@ -257,7 +258,7 @@ def run_evaluation(
     settings: Mapping[str, Any] | None = None,
     policy_info: Mapping[str, Any] | None = None,
     positions: Mapping[str, Any] | None = None,
-    reference: Callable[[Any, Mapping[str, Any]], Trajectory] | None = None,
+    reference: Callable[[Any, Sequence[Mapping[str, Any]]], list[Trajectory]] | None = None,
 ) -> dict[str, Any]:
     """`evaluate` for a policy object and any environment factory (what `evaluate` wires to cage.sim).
 
@@ -277,8 +278,8 @@ def run_evaluation(
         policy_info: extra entries for the results' ``policy`` (e.g. its folder).
         positions: a positions document of at least ``trials`` layouts (default: seeded ones,
             `positions_document`).
-        reference: (level, position) -> what a reference (the task's scripted expert) does from that
-            position, drawn under each level's trials in ``trajectories.png``; None draws none.
+        reference: (level, the trials' positions) -> what a reference (the task's scripted expert) does
+            from each, drawn under the level's trials in ``trajectories.png``; None draws none.
 
     Returns:
         The ``results.json`` document.
@@ -329,12 +330,11 @@ def run_evaluation(
     wall_s = time.perf_counter() - start
     references = None
     if reference is not None:  # after the timing: the reference is not the policy's evaluation
+        references = {}
         with progress_bar(total=total, desc="expert paths for trajectories.png", unit="trial") as bar:
-            references = {name: [] for name in levels}
             for name, level in levels.items():
-                for i in range(trials):
-                    references[name].append(reference(level, positions["positions"][i]))
-                    bar.update()
+                references[name] = reference(level, positions["positions"][:trials])
+                bar.update(trials)
 
     settings = {"batch_size": batch_size, **(settings or {}), "software": software_versions()}
     results = build_results(

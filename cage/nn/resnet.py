@@ -124,7 +124,6 @@ class KeypointEncoder(nn.Module):
             raise ValueError(f"out_dim must be even (2 coordinates per keypoint), got {out_dim=}")
         self.cameras = cameras
         self.out_dim = out_dim
-        self.tokens_per_frame = out_dim // 2 if keypoint_tokens else 1
         self.trunks = nn.ModuleDict({camera: make_trunk() for camera in cameras})
         channels = self.trunks[cameras[0]].out_channels
         self.poolers = nn.ModuleDict({camera: SpatialSoftmax(channels, out_dim // 2) for camera in cameras})
@@ -146,8 +145,8 @@ class KeypointEncoder(nn.Module):
                 with the same (B, T).
 
         Returns:
-            (B, N_cam, T, L, out_dim): L = ``tokens_per_frame`` tokens per camera and frame, cameras in
-            ``self.cameras`` order.
+            (B, N_cam, T, L, out_dim): L tokens per camera and frame (1, or K with ``keypoint_tokens``),
+            cameras in ``self.cameras`` order.
         """
         missing = [camera for camera in self.cameras if camera not in images]
         if missing:

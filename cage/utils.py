@@ -6,6 +6,7 @@ import contextlib
 import functools
 import importlib.metadata
 import io
+import json
 import os
 import platform
 import re
@@ -63,6 +64,19 @@ def refuse_to_replace(path: Path, overwrite: bool, what: str) -> None:
             f"{path.parent} already holds {what} ({path.name}); pass --overwrite true to replace it, or "
             "another --out"
         )
+
+
+def read_json_object(path: Path, error: type[Exception] = ValueError) -> dict[str, Any]:
+    """A JSON object from ``path``; ``error`` names the file when it is missing, not JSON or not an object."""
+    try:
+        value = json.loads(path.read_text())
+    except FileNotFoundError as exc:
+        raise error(f"{path}: missing") from exc
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise error(f"{path}: not JSON ({exc})") from exc
+    if not isinstance(value, dict):
+        raise error(f"{path}: expected a JSON object")
+    return value
 
 
 def figure_png(figure: Any, dpi: int = 120) -> bytes:

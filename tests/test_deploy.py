@@ -5,15 +5,19 @@ from __future__ import annotations
 
 import json
 import os
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from cage import constants as K
 from cage.cli import main
 from cage.deploy import DeployConfig, InferenceProcess, SimRig, run_loop
-from cage.deploy.runtime import InferenceError
+from cage.deploy.inference_process import InferenceError
 from cage.deploy.session import deploy_sim
 from cage.evaluation.control import PostProcess
 from tests.test_policy_cage import tiny_cage
@@ -108,6 +112,57 @@ def test_a_killed_inference_process_holds_and_stops_the_arm(policy_folder) -> No
         rig.close()
     assert log.stopped_by == "inference" and "died" in log.error and 4 <= log.steps < 40
     assert rig.robot.stopped
+
+
+def test_a_policy_that_predicts_nan_stops_the_session_before_the_arm_moves(tmp_path) -> None:
+    policy = tiny_cage(obs_horizon=2)
+    with torch.no_grad():
+        for weight in policy.parameters():  # the normalizer stays valid, every prediction is NaN
+            weight.fill_(float("nan"))
+    policy.save_pretrained(tmp_path / "nan")
+    arm = RecordingArm()
+    inference = InferenceProcess(tmp_path / "nan")
+    try:
+        config = DeployConfig(max_steps=40, hz=20.0, ready_pose=None)
+        log = run_loop(arm, StillGripper(), {"fixed": BlackCamera(), "in_hand": BlackCamera()}, inference, 2,
+                       config, PostProcess())  # fmt: skip
+    finally:
+        inference.close()
+    assert log.stopped_by == "inference" and "non-finite actions (chunk rows [0, 1," in log.error
+    assert [kind for kind, _ in arm.commands] == ["hold"] * (log.steps + 1) and arm.stopped
+
+
+def test_an_inference_process_outlives_no_killed_loop(policy_folder, tmp_path) -> None:
+    """SIGKILL never lets the loop's process send the None that ends the inference process: it must see
+    its parent gone by itself, and not hold the policy (and a GPU's memory) for ever."""
+    script = tmp_path / "loop.py"
+    script.write_text(
+        "import os, signal, sys\n"
+        "from cage.deploy import InferenceProcess\n"
+        "if __name__ == '__main__':\n"
+        f"    inference = InferenceProcess({str(policy_folder)!r})\n"
+        "    print(inference.process.pid, flush=True)\n"
+        "    os.kill(os.getpid(), signal.SIGKILL)\n"
+    )
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    done = subprocess.run([sys.executable, str(script)], env=env, capture_output=True, text=True, timeout=120)
+    assert done.returncode == -9, done.stderr
+    child = int(done.stdout.split()[0])
+    deadline = time.monotonic() + 30.0
+    while _alive(child) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    alive = _alive(child)
+    if alive:
+        os.kill(child, 9)
+    assert not alive, "the inference process kept running after its loop was killed"
+
+
+def _alive(pid: int) -> bool:
+    """Running, not a zombie waiting for a reaper (a container's PID 1 may never reap it)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (FileNotFoundError, ProcessLookupError):
+        return False
 
 
 class SlowInference:
@@ -229,6 +284,45 @@ def test_a_policy_that_reads_depth_gets_depth_and_calibration_from_the_rig() -> 
         run_loop(rig.robot, rig.gripper, cameras, inference, 1, config, PostProcess(), depth_cameras=["side"])
 
 
+class FailingCamera(BlackCamera):
+    def __init__(self, fails_at: int) -> None:
+        self.reads, self.fails_at = 0, fails_at
+
+    def read(self):
+        self.reads += 1
+        if self.reads == self.fails_at:
+            raise OSError("camera unplugged")
+        return super().read()
+
+
+class UnstoppableArm(RecordingArm):
+    def hold(self):
+        raise ConnectionError("link down")
+
+
+def test_an_error_in_the_loop_holds_and_stops_the_arm_and_the_log_says_why() -> None:
+    pose = np.array([[0.5, 0.0, 0.2, -1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.05]] * 20)
+    config = DeployConfig(hz=50.0, max_steps=30, ready_pose=None)
+    arm = RecordingArm()
+    log = run_loop(arm, StillGripper(), {"fixed": FailingCamera(6)}, SlowInference(pose, 0.0), 1, config,
+                   PostProcess())  # fmt: skip
+    assert log.stopped_by == "error" and "OSError: camera unplugged" in log.error and log.steps == 5
+    assert arm.commands[-1][0] == "hold" and arm.stopped
+    # A chunk the ensemble refuses (NaN from a policy outside an `InferenceProcess`) is such an error.
+    nan = SlowInference(pose * np.nan, 0.0)
+    log = run_loop(arm, StillGripper(), {"fixed": BlackCamera()}, nan, 1, config, PostProcess())
+    assert log.stopped_by == "error" and "chunk for step 0 has non-finite values" in log.error
+    # Holding fails too: the arm and the gripper are still stopped, and both errors are in the log.
+    arm = UnstoppableArm()
+    log = run_loop(arm, StillGripper(), {"fixed": FailingCamera(3)}, SlowInference(pose, 0.0), 1, config,
+                   PostProcess())  # fmt: skip
+    assert arm.stopped and log.stopped_by == "error"
+    assert (
+        "camera unplugged" in log.error
+        and "UnstoppableArm.hold failed: ConnectionError: link down" in log.error
+    )
+
+
 def test_late_predictions_hold_instead_of_replaying_stale_actions_and_poses_are_clipped() -> None:
     pose = np.array([[0.9, 0.0, 0.2, -1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.05]] * 20)  # x past the box's 0.75
     arm = RecordingArm()
@@ -242,3 +336,6 @@ def test_late_predictions_hold_instead_of_replaying_stale_actions_and_poses_are_
     moves = [p for kind, p in arm.commands if kind == "move"]
     assert all(np.isclose(p[0], 0.75) for p in moves) and log.clipped == len(moves)
     assert len(log.predictions) >= 2 and log.steps == 24
+    # The deadline is measured from request to arrival, and so is what the log keeps beside the latency.
+    assert all(p["round_trip_s"] >= 0.2 for p in log.predictions)
+    assert log.summary(config)["round_trip_s"]["p50"] >= 0.2

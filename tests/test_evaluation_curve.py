@@ -70,7 +70,7 @@ def test_a_run_without_kept_checkpoints_is_one_clear_error(tmp_path: Path) -> No
 
 
 def test_a_final_policy_newer_than_the_kept_checkpoints_ends_the_curve(run: Path, tmp_path: Path) -> None:
-    final = export_checkpoint(run / "checkpoints" / "last.ckpt", out=run / "policy")
+    final = export_checkpoint(run / "checkpoints" / "last.ckpt", out=run / "policy", overwrite=True)
     try:  # as if max_time had cut the run after its last kept epoch
         (final / "training.json").write_text(tracking.training_state_text(7, 3, "average", None))
         curve = learning_curve(run, "transport", trials=1, out=tmp_path / "c", max_steps=2)

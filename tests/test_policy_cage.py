@@ -156,6 +156,31 @@ def test_folder_with_another_normalization_is_refused(tmp_path: Path) -> None:
         DiffusionPolicy.from_pretrained(tmp_path / "policy")
 
 
+def test_damaged_files_of_a_policy_folder_are_one_error_naming_the_file(tmp_path: Path) -> None:
+    tiny_cage().save_pretrained(tmp_path / "policy")
+    path = tmp_path / "policy" / "normalizer.json"
+    normalizer = json.loads(path.read_text())
+    # The box that clips commands in deployment comes from this file: it must be the weights' box.
+    path.write_text(json.dumps({**normalizer, "workspace_high": [1.0, 1.0, 1.0]}))
+    with pytest.raises(
+        ValueError, match=r"normalizer.json: field 'workspace_high' is \[1.0, 1.0, 1.0\], but"
+    ):
+        DiffusionPolicy.from_pretrained(tmp_path / "policy")
+    path.write_text(json.dumps(normalizer))
+    for name in ("normalizer.json", "manifest.json", "model.safetensors"):
+        damaged = tmp_path / "policy" / name
+        original = damaged.read_bytes() if damaged.is_file() else None
+        damaged.write_bytes(b"{trunc")
+        message = "cannot read the weights" if name.endswith("safetensors") else "not JSON"
+        with pytest.raises(ValueError, match=rf"policy/{name}: {message}"):
+            DiffusionPolicy.from_pretrained(tmp_path / "policy")
+        if original is None:
+            damaged.unlink()
+        else:
+            damaged.write_bytes(original)
+    assert DiffusionPolicy.from_pretrained(tmp_path / "policy") is not None
+
+
 def test_folder_from_before_the_reach_is_refused(tmp_path: Path) -> None:
     """Weights without ``action_codec.reach`` were exported when relative xyz was scaled per box axis."""
     tiny_cage().save_pretrained(tmp_path / "policy")

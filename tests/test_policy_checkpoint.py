@@ -31,6 +31,25 @@ def test_a_checkpoint_without_ema_or_manifest_exports_its_weights(tmp_path: Path
         assert torch.equal(loaded.state_dict()[key], value), key
 
 
+def test_an_export_replaces_only_a_policy_folder_and_only_when_asked(tmp_path: Path) -> None:
+    ckpt = tmp_path / "epoch=1.ckpt"
+    torch.save(lightning_like_checkpoint(tiny_cage()), ckpt)
+    runs = tmp_path / "runs"
+    runs.mkdir()
+    (runs / "notes.txt").write_text("mine")
+    with pytest.raises(FileExistsError, match="runs: exists; pass --overwrite true"):
+        export_checkpoint(ckpt, out=runs)
+    with pytest.raises(FileExistsError, match=r"runs: exists and is not a policy folder \(no config.json\)"):
+        export_checkpoint(ckpt, out=runs, overwrite=True)
+    assert [p.name for p in runs.iterdir()] == ["notes.txt"]
+    folder = export_checkpoint(ckpt, out=tmp_path / "policy")
+    (folder / "stale.txt").write_text("from an earlier export")
+    assert export_checkpoint(ckpt, out=folder, overwrite=True) == folder
+    assert not (folder / "stale.txt").exists()
+    # The checkpoint's own default folder is its export: exporting again replaces it without asking.
+    assert export_checkpoint(ckpt) == export_checkpoint(ckpt) == tmp_path / "policy-step7"
+
+
 def test_a_checkpoint_with_one_reach_for_every_axis_loads_as_the_same_normalization(tmp_path: Path) -> None:
     policy = tiny_cage()
     policy.action_codec.set_bounds([0.1, -0.3, 0.0], [0.7, 0.3, 0.4], 0.09, reach=0.25)

@@ -13,7 +13,7 @@ import torch
 
 from cage import constants as K
 from cage.data.actions import matrix_to_pose10
-from cage.deploy.runtime import warm_up
+from cage.deploy.inference_process import warm_up
 from cage.nn.unet_blocks import ConditionalResidualBlock1D
 from cage.policies import CAGE, DP, DiffusionPolicy, RISELite
 from tests.test_policy_baselines import TINY_RISE, rise_batch

@@ -10,19 +10,18 @@ Per tick (10 Hz by default), as the official deployment (``eval.py``) runs it:
 
 Safety: while a prediction is outstanding for longer than ``deadline_s``, or no chunk covers the tick,
 the arm holds its pose instead of replaying stale actions (counted); a pose outside the workspace box is
-clipped (counted); Ctrl-C, or an inference process that dies or fails, holds and then stops the arm and
-gripper, and the error is reported. Every prediction's latency and every tick's period go to the log.
+clipped (counted); Ctrl-C, an inference process that dies, fails or predicts a non-finite chunk, and any
+other error of the loop (a camera, the arm) hold and then stop the arm and gripper, and the error is
+reported. The inference process ends by itself when the loop's process dies. Every prediction's latency
+(in the inference process, and from request to arrival) and every tick's period go to the log.
 """
 
 from __future__ import annotations
 
-import queue
 import time
 import traceback
-import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -33,17 +32,13 @@ from cage.constants import (
     INFERENCE_INTERVAL,
     READY_POSE,
     READY_WIDTH,
-    InferencePrecision,
 )
 from cage.deploy.hardware import Camera, Gripper, Robot, observe
+from cage.deploy.inference_process import InferenceError
 from cage.evaluation.control import ObservationHistory, PostProcess
 from cage.evaluation.ensemble import TemporalEnsemble, check_schedule
 
 MAX_STEPS = 1000  # ticks of a session when nothing else says (the official deployment's max_timestep)
-
-
-class InferenceError(RuntimeError):
-    """The inference process died or failed; the message carries its traceback."""
 
 
 @dataclass(frozen=True)
@@ -87,7 +82,9 @@ class DeployConfig:
 class DeployLog:
     """What a session did and how long it took; `summary` is what is printed at the end."""
 
-    predictions: list[dict[str, float]] = field(default_factory=list)  # step, latency_s
+    # step, latency_s (predict_action in the inference process), round_trip_s (request to arrival, what
+    # the deadline is measured on: the queue's transfers included)
+    predictions: list[dict[str, float]] = field(default_factory=list)
     periods_s: list[float] = field(default_factory=list)
     holds: int = 0  # ticks the arm held: no chunk yet, or a prediction past its deadline
     late: int = 0  # ticks with a prediction outstanding past the deadline
@@ -98,12 +95,11 @@ class DeployLog:
     error: str | None = None
 
     def summary(self, config: DeployConfig) -> dict[str, Any]:
-        latency = np.array([p["latency_s"] for p in self.predictions] or [np.nan])
         periods = np.array(self.periods_s or [np.nan])
         return {
             "steps": self.steps, "stopped_by": self.stopped_by, "predictions": len(self.predictions),
-            "latency_s": {"mean": _f(latency.mean()), "p50": _f(np.median(latency)),
-                          "p95": _f(np.percentile(latency, 95)), "max": _f(latency.max())},
+            "latency_s": _spread([p["latency_s"] for p in self.predictions]),
+            "round_trip_s": _spread([p["round_trip_s"] for p in self.predictions if "round_trip_s" in p]),
             "period_s": {"target": 1.0 / config.hz, "mean": _f(periods.mean()),
                          "jitter_std": _f(periods.std()), "max": _f(periods.max())},
             "holds": self.holds, "late": self.late, "skipped_requests": self.skipped_requests,
@@ -112,163 +108,6 @@ class DeployLog:
 
     def to_json(self, config: DeployConfig) -> dict[str, Any]:
         return {"config": asdict(config), "summary": self.summary(config), **asdict(self)}
-
-
-class InferenceProcess:
-    """A policy folder's `predict_action` in a process of its own, fed and read without blocking.
-
-    Args:
-        policy_folder: a folder written by ``DiffusionPolicy.save_pretrained``.
-        device: torch device of the policy.
-        threads: torch threads of the process.
-        start_timeout_s: how long loading the policy may take.
-        compile_denoiser: run the denoiser compiled (`DiffusionPolicy.compile_denoiser`: CUDA graphs on a
-            GPU), compiled while the policy loads (`warm_up`: within ``start_timeout_s``).
-        precision: float32 ("32-true") or bf16 autocast ("bf16-mixed": native on GPUs from Ampere on and
-            CPUs with AVX-512 BF16 or AMX; `DiffusionPolicy.set_inference_precision`).
-    """
-
-    def __init__(
-        self,
-        policy_folder: str | Path,
-        device: str = "cpu",
-        threads: int = 1,
-        start_timeout_s: float = 300.0,
-        compile_denoiser: bool = False,
-        precision: InferencePrecision = "32-true",
-    ):
-        import torch.multiprocessing as mp
-
-        if threads < 1 or start_timeout_s <= 0:
-            raise ValueError(f"need threads >= 1 and start_timeout_s > 0, got {threads=} {start_timeout_s=}")
-        context = mp.get_context("spawn")  # no fork of a process holding threads, a renderer or CUDA
-        self.requests, self.results = context.Queue(maxsize=1), context.Queue()
-        self.process = context.Process(
-            target=_serve,
-            args=(
-                str(policy_folder),
-                device,
-                threads,
-                compile_denoiser,
-                precision,
-                self.requests,
-                self.results,
-            ),
-            daemon=True,
-        )
-        self.process.start()
-        self.busy = False
-        kind, *payload = self._first_message(policy_folder, start_timeout_s)
-        if kind != "ready":
-            self.close()
-            raise InferenceError(f"the inference process failed to load {policy_folder}:\n{payload[-1]}")
-
-    def _first_message(self, policy_folder: str | Path, timeout_s: float) -> tuple:
-        """ "ready" or "error" from the starting process; waits in short slices so that a process that died
-        without a word (killed, out of memory) is told at once, not after the whole timeout."""
-        deadline = time.monotonic() + timeout_s
-        while True:
-            try:
-                return self.results.get(timeout=min(0.5, max(0.0, deadline - time.monotonic())))
-            except queue.Empty:
-                pass
-            if not self.process.is_alive():
-                try:  # its last message may have arrived just before it exited
-                    return self.results.get(timeout=0.5)
-                except queue.Empty:
-                    self.close()
-                    raise InferenceError(
-                        f"the inference process died while loading {policy_folder} "
-                        f"(exit code {self.process.exitcode})"
-                    ) from None
-            if time.monotonic() >= deadline:
-                self.close()
-                raise InferenceError(f"the inference process did not load {policy_folder} in {timeout_s:g} s")
-
-    def submit(self, step: int, obs: dict[str, Any]) -> bool:
-        """Hand over the observation of tick ``step``; False (nothing sent) while a prediction runs."""
-        if self.busy:
-            return False
-        self.requests.put_nowait((step, obs))
-        self.busy = True
-        return True
-
-    def poll(self) -> list[tuple[int, np.ndarray, float]]:
-        """The (step, (T_a, 10) chunk, seconds) that have arrived; raises `InferenceError` if it failed."""
-        arrived = []
-        while True:
-            try:
-                kind, *payload = self.results.get_nowait()
-            except queue.Empty:
-                break
-            if kind == "error":
-                raise InferenceError(f"the inference process failed at step {payload[0]}:\n{payload[1]}")
-            arrived.append(tuple(payload))
-            self.busy = False
-        if not arrived and not self.process.is_alive():
-            raise InferenceError(f"the inference process died (exit code {self.process.exitcode})")
-        return arrived
-
-    def close(self) -> None:
-        if self.process.is_alive():
-            try:
-                self.requests.put_nowait(None)
-            except queue.Full:
-                pass
-            self.process.join(timeout=5)
-        if self.process.is_alive():
-            self.process.terminate()
-            self.process.join(timeout=5)
-
-
-def _serve(
-    folder: str,
-    device: str,
-    threads: int,
-    compile_denoiser: bool,
-    precision: InferencePrecision,
-    requests: Any,
-    results: Any,
-) -> None:
-    """The inference process: load the policy, then answer requests until a None arrives."""
-    import torch
-
-    try:
-        torch.set_num_threads(threads)
-        from cage.policies import DiffusionPolicy
-
-        policy = DiffusionPolicy.from_pretrained(folder, map_location=device).eval()
-        policy.set_inference_precision(precision)
-        if compile_denoiser:
-            policy.compile_denoiser()
-            warm_up(policy)
-    except Exception:  # reported to the loop, which stops
-        results.put(("error", -1, traceback.format_exc()))
-        return
-    results.put(("ready",))
-    while (request := requests.get()) is not None:
-        step, obs = request
-        start = time.perf_counter()
-        try:
-            chunk = policy.predict_action(obs)[0].detach().cpu().numpy()
-        except Exception:
-            results.put(("error", step, traceback.format_exc()))
-            return
-        results.put(("chunk", step, chunk, time.perf_counter() - start))
-
-
-def warm_up(policy: Any) -> None:
-    """One prediction on a `blank_observation`, forgotten afterwards: what compiles at a first call (the
-    denoiser of `compile_denoiser`) does so before the loop starts, not while the arm waits for a chunk."""
-    from cage.data.observation import blank_observation
-
-    try:
-        policy.predict_action(blank_observation(policy.data_spec))
-    except Exception as exc:  # only a head start: the first real prediction compiles instead
-        warnings.warn(
-            f"warming {type(policy).__name__} up failed ({type(exc).__name__}: {exc})", stacklevel=2
-        )
-    policy.reset()
 
 
 def run_loop(
@@ -297,8 +136,9 @@ def run_loop(
             `DepthCamera`: its depth and calibration are served with every observation.
 
     Returns:
-        The log. A KeyboardInterrupt or an `InferenceError` holds and stops the hardware; the log then
-        says so (``stopped_by``, ``error``) and the interrupt is not re-raised.
+        The log. A KeyboardInterrupt, an `InferenceError` or any other error of the loop holds and stops
+        the hardware; the log then says so (``stopped_by``: "interrupt", "inference" or "error", and
+        ``error``) and nothing is re-raised, so that the caller can still write the log.
     """
     log = DeployLog()
     period = 1.0 / config.hz
@@ -332,9 +172,11 @@ def run_loop(
                     log.skipped_requests += 1
             for requested, chunk, seconds in inference.poll():
                 ensemble.add(requested, chunk)
-                log.predictions.append({"step": requested, "latency_s": float(seconds)})
+                record = {"step": requested, "latency_s": float(seconds)}
                 if outstanding is not None and outstanding[0] == requested:
+                    record["round_trip_s"] = time.perf_counter() - outstanding[1]
                     outstanding = None
+                log.predictions.append(record)
             late = outstanding is not None and time.perf_counter() - outstanding[1] > config.deadline_s
             log.late += late
             try:
@@ -366,21 +208,38 @@ def run_loop(
         log.stopped_by, log.error = "interrupt", "stopped by Ctrl-C"
     except InferenceError as error:
         log.stopped_by, log.error = "inference", str(error)
+    except Exception:  # a camera, the arm, a chunk the ensemble refuses: the arm must still hold and stop
+        log.stopped_by, log.error = "error", traceback.format_exc()
     finally:
-        if log.stopped_by in ("interrupt", "inference"):
-            robot.hold()
-        robot.stop()
-        gripper.stop()
+        _halt(robot, gripper, log)
     return log
+
+
+def _halt(robot: Robot, gripper: Gripper, log: DeployLog) -> None:
+    """Hold (after an interruption or an error), then stop the arm and the gripper: each is tried whatever
+    the one before it did, and what failed is added to the log's error instead of hiding the first one."""
+    steps = [robot.stop, gripper.stop]
+    if log.stopped_by in ("interrupt", "inference", "error"):
+        steps.insert(0, robot.hold)
+    failed = []
+    for halt in steps:
+        try:
+            halt()
+        except BaseException as exc:  # a second Ctrl-C included: the next step must still run
+            failed.append(f"{halt.__qualname__} failed: {type(exc).__name__}: {exc}")
+    if failed:
+        log.error = "; ".join([log.error or "stopping the hardware failed", *failed])
+        log.stopped_by = log.stopped_by if log.stopped_by in ("interrupt", "inference") else "error"
 
 
 def format_summary(summary: Mapping[str, Any]) -> str:
     """The session's summary as plain text."""
     latency, period = summary["latency_s"], summary["period_s"]
+    round_trip = summary.get("round_trip_s") or {"p95": None}
     lines = [
         f"{summary['steps']} ticks ({summary['stopped_by']}), {summary['predictions']} predictions",
         f"prediction latency: mean {_ms(latency['mean'])}, p95 {_ms(latency['p95'])}, "
-        f"max {_ms(latency['max'])}",
+        f"max {_ms(latency['max'])}; request to arrival p95 {_ms(round_trip['p95'])}",
         f"loop period: {_ms(period['mean'])} (target {_ms(period['target'])}), "
         f"jitter {_ms(period['jitter_std'])}, max {_ms(period['max'])}",
         f"holds {summary['holds']} (late predictions {summary['late']}), skipped requests "
@@ -393,6 +252,12 @@ def format_summary(summary: Mapping[str, Any]) -> str:
 
 def _ms(seconds: float | None) -> str:
     return "n/a" if seconds is None else f"{seconds * 1000:.1f} ms"
+
+
+def _spread(seconds: Sequence[float]) -> dict[str, float | None]:
+    values = np.array(seconds or [np.nan])
+    return {"mean": _f(values.mean()), "p50": _f(np.median(values)), "p95": _f(np.percentile(values, 95)),
+            "max": _f(values.max())}  # fmt: skip
 
 
 def _f(value: float) -> float | None:

@@ -9,7 +9,8 @@ from typing import Any
 
 from cage.constants import InferencePrecision
 from cage.deploy.hardware import SimRig
-from cage.deploy.runtime import DeployConfig, InferenceProcess, run_loop
+from cage.deploy.inference_process import InferenceProcess
+from cage.deploy.runtime import DeployConfig, run_loop
 from cage.evaluation.ensemble import check_schedule
 from cage.utils import write_atomic
 
@@ -51,18 +52,16 @@ def deploy_sim(
     """
     from cage.evaluation.control import PostProcess
     from cage.evaluation.recorded import recorded_image_size
-    from cage.policies.folder import policy_on_meta
+    from cage.policies.folder import MANIFEST_NAME, NORMALIZER_NAME, policy_on_meta
     from cage.sim import task_spec
-    from cage.utils import refuse_to_replace
+    from cage.utils import read_json_object, refuse_to_replace
 
     path = Path(out) / "deploy_log.json"
     refuse_to_replace(path, overwrite, "the log of a deployment session")
     folder = Path(policy_folder)
     meta = policy_on_meta(folder)  # the inference process reads the weights, once
-    bounds = json.loads((folder / "normalizer.json").read_text())
-    manifest = (
-        json.loads((folder / "manifest.json").read_text()) if (folder / "manifest.json").is_file() else None
-    )
+    bounds = read_json_object(folder / NORMALIZER_NAME)
+    manifest = read_json_object(folder / MANIFEST_NAME) if (folder / MANIFEST_NAME).is_file() else None
     postprocess = PostProcess.for_bounds(bounds, meta.data_spec.action_frame, manifest)
     settings = asdict(config) if config is not None else {}
     settings["max_steps"] = max_steps or settings.get("max_steps") or task_spec(task).max_steps

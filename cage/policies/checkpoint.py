@@ -21,7 +21,7 @@ from cage import tracking
 from cage.constants import CONFIG_FILENAME
 from cage.data.manifest import resolve_shards
 from cage.policies.base import CHECKPOINT_MANIFEST_KEY, DiffusionPolicy
-from cage.policies.folder import policy_class
+from cage.policies.folder import CONFIG_NAME, policy_class
 
 
 def load_checkpoint(
@@ -103,7 +103,7 @@ def load_checkpoint(
         if k not in ("state_dict", "current_model_state", "optimizer_states")
     }
     info["averaged"] = "current_model_state" in checkpoint
-    return policy, info
+    return policy.to(map_location), info
 
 
 def export_checkpoint(
@@ -111,6 +111,7 @@ def export_checkpoint(
     out: str | Path | None = None,
     weights: Literal["average", "current"] = "average",
     shards: str | Path | None = None,
+    overwrite: bool = False,
 ) -> Path:
     """Write the policy folder of a checkpoint, like the one ``cage fit`` exports at its end.
 
@@ -121,18 +122,24 @@ def export_checkpoint(
     Args:
         ckpt: the ``.ckpt`` file.
         out: the folder to write (default: ``policy-step<global step>`` in the run folder, next to
-            ``checkpoints/``); an existing folder is replaced only once the new one is complete.
+            ``checkpoints/``, which a new export of the checkpoint replaces). A folder is replaced only
+            once the new one is complete, and only if it is a policy folder.
         weights: "average" (EMA) or "current" weights; see `load_checkpoint`.
         shards: the training shard set, for checkpoints that do not carry its manifest.
+        overwrite: replace an existing policy folder at ``out``.
 
     Returns:
         The policy folder.
     """
     ckpt = Path(ckpt)
+    if out is not None and Path(out).exists() and not overwrite:
+        raise FileExistsError(f"{out}: exists; pass --overwrite true to replace it, or another --out")
     policy, info = load_checkpoint(ckpt, weights, shards)
     step, epoch = int(info.get("global_step", 0)), int(info.get("epoch", 0))
     run_dir = ckpt.parent.parent if ckpt.parent.name == "checkpoints" else ckpt.parent
     folder = Path(out) if out is not None else run_dir / f"policy-step{step}"
+    if folder.exists() and not (folder / CONFIG_NAME).is_file():  # `--out runs/` must not delete the runs
+        raise FileExistsError(f"{folder}: exists and is not a policy folder (no {CONFIG_NAME}): not replaced")
     if not info["averaged"]:
         weights = "current"  # trained without EMA: the checkpoint's weights are the training weights
     extra = {tracking.TRAINING_STATE: tracking.training_state_text(step, epoch, weights, str(ckpt.resolve()))}

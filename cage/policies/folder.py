@@ -19,9 +19,10 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import torch
+from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
-from cage.utils import atomic_directory
+from cage.utils import atomic_directory, read_json_object
 
 if TYPE_CHECKING:
     from cage.policies.base import DiffusionPolicy
@@ -55,7 +56,10 @@ def load_policy(
     """Rebuild the policy of a folder; its class must be ``base`` or a subclass (see `from_pretrained`)."""
     folder = Path(folder)
     policy = build_policy(folder, base)
-    state = per_axis_reach(load_file(str(folder / WEIGHTS_NAME), device=str(map_location)))
+    try:
+        state = per_axis_reach(load_file(str(folder / WEIGHTS_NAME), device=str(map_location)))
+    except (OSError, SafetensorError) as exc:  # missing, truncated, not safetensors
+        raise ValueError(f"{folder / WEIGHTS_NAME}: cannot read the weights ({exc})") from exc
     missing, unexpected = policy.load_state_dict(state, strict=False)
     missing = set(missing) - policy.referenced_state_keys()
     if "action_codec.reach" in missing and policy.action_codec.representation == "absolute":
@@ -74,7 +78,7 @@ def load_policy(
     _check_normalizer(folder / NORMALIZER_NAME, policy.action_codec.bounds())
     manifest_path = folder / MANIFEST_NAME
     if manifest_path.is_file():
-        policy.data_manifest = json.loads(manifest_path.read_text())
+        policy.data_manifest = read_json_object(manifest_path)
     policy = policy.to(map_location)
     if inference:
         policy.eval()
@@ -88,11 +92,8 @@ def build_policy(folder: str | Path, base: type[DiffusionPolicy]) -> DiffusionPo
     config_path = Path(folder) / CONFIG_NAME
     if not config_path.is_file():
         raise FileNotFoundError(f"{config_path}: not a cage policy folder (no {CONFIG_NAME})")
-    try:
-        config = json.loads(config_path.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{config_path}: not JSON ({exc})") from exc
-    if not isinstance(config, dict) or not isinstance(config.get("class_path"), str):
+    config = read_json_object(config_path)
+    if not isinstance(config.get("class_path"), str):
         raise ValueError(f"{config_path}: needs 'class_path', the policy's class (cage.policies.CAGE)")
     if not isinstance(config.get("init_args", {}), dict):
         raise ValueError(f"{config_path}: 'init_args' must be an object of the class's arguments")
@@ -147,7 +148,7 @@ def _check_normalizer(path: Path, bounds: dict[str, Any]) -> None:
     """The folder's normalizer.json must describe the normalization this code applies to its weights."""
     if not path.is_file():
         return
-    written = json.loads(path.read_text())
+    written = read_json_object(path)
     if "xyz_scale" not in written:
         if bounds["representation"] == "absolute":
             return  # absolute xyz was always mapped box -> [-1, 1]
@@ -155,8 +156,22 @@ def _check_normalizer(path: Path, bounds: dict[str, Any]) -> None:
             f"{path}: no field 'xyz_scale': exported by an older cage whose relative actions were scaled "
             f"2x larger; its actions would decode wrongly here. Retrain, or decode with that version."
         )
-    if not torch.allclose(torch.tensor(written["xyz_scale"]), torch.tensor(bounds["xyz_scale"]), rtol=1e-5):
-        raise ValueError(
-            f"{path}: field 'xyz_scale' is {written['xyz_scale']}, but the weights' bounds give "
-            f"{bounds['xyz_scale']}: the folder's files disagree"
+    # The box and the width clip commands in deployment (`cage deploy` reads them here), the weights'
+    # bounds decode: both must be one normalization.
+    for name in ("representation", "xyz_scale", "workspace_low", "workspace_high", "width_max"):
+        if name in written and not _same(written[name], bounds[name]):
+            raise ValueError(
+                f"{path}: field {name!r} is {written[name]}, but the weights' bounds give {bounds[name]}: "
+                "the folder's files disagree"
+            )
+
+
+def _same(written: Any, expected: Any) -> bool:
+    if isinstance(expected, str) or isinstance(written, str):
+        return written == expected
+    try:
+        return torch.allclose(
+            torch.tensor(written, dtype=torch.float64), torch.tensor(expected, dtype=torch.float64), rtol=1e-5
         )
+    except (TypeError, ValueError, RuntimeError):  # another shape, not numbers
+        return False

@@ -3,10 +3,11 @@
 A policy predicting every N control steps from T_o frames per camera sees min(N, T_o) new frames per
 camera and call; the rest were encoded by an earlier call. Each frame is encoded on its own (no encoder
 mixes frames), so its tokens can be kept. Entries are addressed by the frame's content (its cropped
-uint8 pixels, camera and precision): a hit is a frame with the same bytes, whose tokens are the same, so
-a reset or refilled history cannot reach stale tokens. The encoder's weights are not in the address: after
-they change the cache must be cleared (`DiffusionPolicy` does on its `load_state_dict` and `train()`). Each
-call keeps only the entries it used: the cache holds one window of frames per episode of the batch.
+uint8 pixels, camera, device and precision): a hit is a frame with the same bytes, whose tokens are the
+same, so a reset or refilled history cannot reach stale tokens, nor a moved policy another device's. The
+encoder's weights are not in the address: after they change the cache must be cleared (`DiffusionPolicy`
+does on its `load_state_dict` and `train()`). Each call keeps only the entries it used: the cache holds
+one window of frames per episode of the batch.
 """
 
 from __future__ import annotations
@@ -54,7 +55,13 @@ class FrameTokenCache:
             frames = rearrange(images[camera], "b t c h w -> (b t) c h w")
             pixels = frames.contiguous().cpu().numpy()
             keys[camera] = [
-                (camera, precision, frame.shape, hashlib.blake2b(frame.data, digest_size=16).digest())
+                (
+                    camera,
+                    first.device,
+                    precision,
+                    frame.shape,
+                    hashlib.blake2b(frame.data, digest_size=16).digest(),
+                )
                 for frame in pixels
             ]
             missing = {}

@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
-import json
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 from PIL import Image
@@ -38,16 +36,3 @@ def read_rgb_frames(paths: Sequence[Path], error: type[Exception], resize: int |
         if frames[-1].shape != frames[0].shape:
             raise error(f"{path}: {frames[-1].shape[:2]} pixels, the first frame has {frames[0].shape[:2]}")
     return np.stack(frames)
-
-
-def read_json_object(path: Path, error: type[Exception]) -> dict[str, Any]:
-    """A JSON object from ``path``; ``error`` names the file when it is missing, not JSON or not an object."""
-    try:
-        value = json.loads(path.read_text())
-    except FileNotFoundError as exc:
-        raise error(f"{path}: missing") from exc
-    except (OSError, json.JSONDecodeError) as exc:
-        raise error(f"{path}: not JSON ({exc})") from exc
-    if not isinstance(value, dict):
-        raise error(f"{path}: expected a JSON object")
-    return value

@@ -28,9 +28,9 @@ import numpy as np
 
 from cage.data.episode import CAMERA_NAME, Episode
 from cage.data.shards import camera_layout, layout_difference
-from cage.data.sources.files import IMAGE_SUFFIXES, read_json_object, read_rgb_frames
+from cage.data.sources.files import IMAGE_SUFFIXES, read_rgb_frames
 from cage.data.sources.report import write_converted, write_report
-from cage.utils import progress_bar
+from cage.utils import progress_bar, read_json_object
 
 POSE_FILES = ("proprio.npy", "action.npy")
 CALIBRATION_SHAPES = {"intrinsics": (3, 3), "extrinsics": (4, 4)}  # cameras.json: camera -> kind -> rows

@@ -46,10 +46,10 @@ from PIL import Image
 
 from cage.data.episode import Episode
 from cage.data.shards import camera_layout, layout_difference
-from cage.data.sources.files import IMAGE_SUFFIXES, read_json_object, read_rgb_frames
+from cage.data.sources.files import IMAGE_SUFFIXES, read_rgb_frames
 from cage.data.sources.poses import rotation_matrices
 from cage.data.sources.report import write_converted, write_report
-from cage.utils import progress_bar
+from cage.utils import progress_bar, read_json_object
 
 DEMO_NAME = re.compile(r"^task_(\d+)_user_(\d+)_scene_(\d+)_cfg_(\d+)$")
 MIN_LENGTH_MS, MAX_LENGTH_MS, WINDOW_SLACK_MS = 1_000, 120_000, 50

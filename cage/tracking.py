@@ -255,7 +255,11 @@ def register_policy(
     try:
         client.get_registered_model(name)
     except MlflowException:
-        client.create_registered_model(name, description="cage policies (exported policy folders)")
+        try:
+            client.create_registered_model(name, description="cage policies (exported policy folders)")
+        except MlflowException as error:  # a fit beside this one registered the first version meanwhile
+            if error.error_code != "RESOURCE_ALREADY_EXISTS":
+                raise
     tags = {MONITOR_TAG: monitor, MODE_TAG: mode}
     if score is not None:
         tags[SCORE_TAG] = repr(float(score))

@@ -94,6 +94,20 @@ def test_the_shipped_registry_loads_and_every_study_member_exists(monkeypatch: p
     monkeypatch.setattr(registry_module, "SIMULATOR_REVISION", SIMULATOR_REVISION + 1)
     revised = registry.member("transport/cage", registry.preset("smoke"), ("L0",))
     assert smoke.fingerprint != revised.fingerprint
+    monkeypatch.undo()
+    # Demonstrations of another expert revision likewise (the data's check comes later than the skip).
+    from cage.sim.experts import TransportExpert
+
+    monkeypatch.setattr(TransportExpert, "revision", TransportExpert.revision + 1)
+    assert (
+        registry.member("transport/cage", registry.preset("smoke"), ("L0",)).fingerprint != smoke.fingerprint
+    )
+    monkeypatch.undo()
+    # The experts of the time before fingerprints covered them leave those fingerprints as they were.
+    assert (
+        registry_module._expert_revision("transport")
+        == registry_module.FINGERPRINTS_BEFORE_EXPERTS["transport"]
+    )
     # RISE-lite is evaluated with RISE's ensemble (all T_a steps, newer chunks weighing more).
     # RISE's weighs a chunk exp(-0.01 * its age in steps): k per chunk follows the prediction interval.
     for preset, k in (("paper", -0.04), ("cpu", -0.01)):
@@ -277,6 +291,26 @@ def test_experiment_configs_compose_last_and_shape_the_fingerprint(tmp_path: Pat
     assert registry.member("a", registry.preset("plain"), ("L0",)).fingerprint != plain.fingerprint
 
 
+def test_an_edit_to_a_users_levels_file_changes_the_members_of_its_levels(tmp_path: Path) -> None:
+    default = (ROOT / "cage/sim/levels/default.yaml").read_text()
+    levels = tmp_path / "levels.yaml"
+    levels.write_text(default)
+    folder = write_registry(
+        tmp_path,
+        f"a:\n  task: transport\n  method: cage\n  configs: [{TINY}]\n  evaluation: {{levels: {levels}}}\n",
+        "",
+        "plain:\n  configs: {cage: []}\n",
+    )
+    registry = load_registry(folder)
+    before = registry.member("a", registry.preset("plain"), ("L0", "L1_bg")).fingerprint
+    levels.write_text(default.replace("# `base` is", "# edited: `base` is"))  # a comment: the same levels
+    assert registry.member("a", registry.preset("plain"), ("L0", "L1_bg")).fingerprint == before
+    levels.write_text(default.replace("size: 0.06, rgba: [0.95", "size: 0.05, rgba: [0.95"))  # L1_obj
+    assert registry.member("a", registry.preset("plain"), ("L0", "L1_bg")).fingerprint == before
+    levels.write_text(default.replace("texture: white_leather", "texture: wood"))
+    assert registry.member("a", registry.preset("plain"), ("L0", "L1_bg")).fingerprint != before
+
+
 def test_unknown_study_lists_the_known_ones(capsys: pytest.CaptureFixture) -> None:
     assert main(["study", "run", "ablation", "--registry", str(ROOT / "registry")]) == 2
     error = capsys.readouterr().err
@@ -333,8 +367,19 @@ def test_study_resumes_and_refuses_a_changed_member_unless_forced(tmp_path: Path
     table = (tmp_path / "out" / "tiny" / "smoke" / "report" / "table.csv").read_text().splitlines()
     assert len(table) == 1 + 2 * 3 and all(first.run_id in row for row in table[1:])
 
+    # A run cut off while it was evaluating, which an older cage had let Lightning end FINISHED.
+    first_run = client.get_run(first.run_id)
+    cut = client.create_run(first_run.info.experiment_id, tags={
+        "mlflow.parentRunId": first_run.data.tags["mlflow.parentRunId"], "cage.member": "transport/tiny",
+        "cage.seed": "42", "cage.status": "evaluating",
+    }).info.run_id  # fmt: skip
+    client.set_terminated(cut, status="FINISHED")
     (forced,) = run_study("tiny", "smoke", registry=registry, force=True, **common)
     assert forced.trained and forced.run_id != first.run_id
+    assert (
+        client.get_run(cut).info.status == "KILLED"
+        and client.get_run(cut).data.tags["cage.status"] == "failed"
+    )
 
     assert client.get_run(first.run_id).data.tags["cage.status"] == "superseded"
     assert client.get_run(forced.run_id).data.params["model/init_args/lr"] == "0.001"
@@ -403,12 +448,18 @@ def test_the_study_run_ends_with_the_last_side_by_side_share(tmp_path: Path, mon
         (parent,) = client.search_runs([experiment], filter_string="tags.`cage.role` = 'study'")
         return parent.info.status
 
+    def member_status(member: str) -> str:
+        experiment = client.get_experiment_by_name("study/pair").experiment_id
+        (run,) = client.search_runs([experiment], filter_string=f"tags.`cage.member` = '{member}'")
+        return run.info.status
+
     real_evaluate, seen = cage.evaluation.evaluate, []
 
     def out_of_memory(args):
         raise RuntimeError("oom")
 
     def other_share_ends_meanwhile(*args, **kwargs):  # transport/tiny is evaluating: tiny-b's share runs
+        seen.append(member_status("transport/tiny"))  # not FINISHED by the fit's end: not evaluated yet
         with monkeypatch.context() as patch:
             patch.setattr("cage.training.CageCLI", out_of_memory)
             with pytest.raises(RuntimeError, match="oom"):
@@ -419,8 +470,11 @@ def test_the_study_run_ends_with_the_last_side_by_side_share(tmp_path: Path, mon
     with monkeypatch.context() as patch:
         patch.setattr(cage.evaluation, "evaluate", other_share_ends_meanwhile)
         run_study("pair", "smoke", registry=registry, members=["transport/tiny"], **common)
-    assert seen == ["RUNNING"]  # the failed share did not end the study under the member evaluating
-    assert parent_status() == "FAILED"  # the last share saw tiny-b's failed run
+    assert seen == [
+        "RUNNING",
+        "RUNNING",
+    ]  # the failed share did not end the study under the member evaluating
+    assert parent_status() == "FAILED" and member_status("transport/tiny") == "FINISHED"
     run_study("pair", "smoke", registry=registry, members=["transport/tiny-b"], **common)
     assert parent_status() == "FINISHED"
 
@@ -740,3 +794,31 @@ def test_smoke_ablation_study_against_a_real_server(mlflow_server: str, tmp_path
         assert f"| {label} |" in markdown
     assert "L1_cam drop" in markdown
     assert "Preset: every code path in seconds per member" in markdown  # what the rows hold at this preset
+
+
+def test_the_table_averages_only_the_seeds_of_a_members_newest_config(tmp_path: Path) -> None:
+    """A forced retrain cut off after seed 0 of [0, 1]: seed 1's finished run is the old config's, and
+    averaging it with the new seed 0 would be a mean over two configs."""
+    from mlflow import MlflowClient
+
+    from cage.study.report import study_tables
+
+    client = MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    experiment = client.create_experiment("study/tiny")
+    parent = client.create_run(experiment, tags={
+        "cage.role": "study", "cage.members": "transport/tiny", "cage.levels": "L0", "cage.stages": "reach",
+    })  # fmt: skip
+    made = {}
+    for fingerprint, seed, rate in (("old", "0", 0.2), ("old", "1", 0.4), ("new", "0", 0.9)):
+        run = client.create_run(experiment, tags={
+            "mlflow.parentRunId": parent.info.run_id, "cage.member": "transport/tiny", "cage.seed": seed,
+            "cage.status": "done", "cage.fingerprint": fingerprint, "cage.task": "transport",
+            "cage.stages": "reach",
+        }).info.run_id  # fmt: skip
+        client.log_metric(run, "eval/transport/L0/reach", rate)
+        made[fingerprint, seed] = run
+        time.sleep(0.01)  # start times in this order
+    client.set_tag(made["old", "0"], "cage.status", "superseded")  # the runner does once seed 0 retrained
+    (table,) = study_tables(client, experiment, client.get_run(parent.info.run_id))
+    assert table.runs["transport/tiny"] == [("0", made["new", "0"])]
+    assert table.cell("transport/tiny", "L0", "reach")[0] == pytest.approx(0.9)

@@ -13,6 +13,7 @@ import pytest
 import torch
 import yaml
 from mlflow import MlflowClient
+from mlflow.exceptions import MlflowException
 
 from cage import tracking
 from cage.cli import main
@@ -88,7 +89,23 @@ def test_exported_policy_is_registered_with_last_and_best_aliases(tracked_fit: d
     assert float(version.tags[tracking.SCORE_TAG]) == pytest.approx(val_loss)
 
 
-def test_best_alias_follows_the_best_score_of_its_monitor(tmp_path: Path) -> None:
+def test_a_second_export_into_a_run_leaves_the_registered_weights_alone(tmp_path: Path) -> None:
+    """A fit resumed into its own run exports again: a version's source (``runs:/<run>/policy``) is not a
+    copy, so the new export goes beside it."""
+    from cage.callbacks.run import unused_artifact_path
+
+    client = MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    run_id = client.create_run(client.create_experiment("resume")).info.run_id
+    (tmp_path / "export").mkdir()
+    (tmp_path / "export" / "model.safetensors").write_text("weights")
+    assert unused_artifact_path(client, run_id, "policy", 100) == "policy"
+    client.log_artifacts(run_id, str(tmp_path / "export"), artifact_path="policy")
+    assert unused_artifact_path(client, run_id, "policy", 200) == "policy-step200"
+    client.log_artifacts(run_id, str(tmp_path / "export"), artifact_path="policy-step200")
+    assert unused_artifact_path(client, run_id, "policy", 200) == "policy-step200-2"
+
+
+def test_best_alias_follows_the_best_score_of_its_monitor(tmp_path: Path, monkeypatch) -> None:
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     client = MlflowClient(uri)
     experiment = client.create_experiment("aliases")
@@ -116,6 +133,14 @@ def test_best_alias_follows_the_best_score_of_its_monitor(tmp_path: Path) -> Non
     assert best == ["1", "2", "2", "2", "5", "5", "7", "8", "8"]
     with pytest.raises(ValueError, match="mode must be 'min' or 'max'"):
         tracking.register_policy(tracking.RunReference(uri, run_id), "m", score=1.0, mode="maximum")
+
+    # Two fits of one experiment ending together: both find no model, one creates it first.
+    def not_yet(client, name):  # what the later of the two saw
+        monkeypatch.undo()
+        raise MlflowException(f"Registered Model with name={name} not found")
+
+    monkeypatch.setattr(MlflowClient, "get_registered_model", not_yet)
+    assert tracking.register_policy(tracking.RunReference(uri, run_id), "m", score=1.0) == "10"
 
 
 def test_closed_loop_success_is_a_training_metric_checkpoints_and_the_registry_select_by(

@@ -154,7 +154,8 @@ class ExportPolicy(Callback):
         if reference is None:
             return
         client = logger.experiment
-        client.log_artifacts(reference.run_id, str(self.export_dir), artifact_path=self.dirname)
+        artifact_path = unused_artifact_path(client, reference.run_id, self.dirname, trainer.global_step)
+        client.log_artifacts(reference.run_id, str(self.export_dir), artifact_path=artifact_path)
         if self.register:
             tags = client.get_run(reference.run_id).data.tags
             name = tracking.registered_model_name(
@@ -164,13 +165,21 @@ class ExportPolicy(Callback):
             monitor, mode = selection_metric(trainer)
             score = trainer.callback_metrics.get(monitor)
             version = tracking.register_policy(
-                reference, name, self.dirname, None if score is None else float(score), monitor, mode
+                reference, name, artifact_path, None if score is None else float(score), monitor, mode
             )
             rank_zero_info(f"Registered model {name} version {version} (models:/{name}/{version})")
         rank_zero_info(
             f"MLflow run {reference.run_id} (experiment {reference.experiment_id}) "
             f"at {reference.tracking_uri}"
         )
+
+
+def unused_artifact_path(client: Any, run_id: str, dirname: str, step: int) -> str:
+    """``dirname``, or ``<dirname>-step<step>`` where the run has it already (a fit resumed into its own
+    run): a registered version's source is not copied, and logging over it would change its weights."""
+    taken = {item.path for item in client.list_artifacts(run_id)}
+    candidates = (dirname, f"{dirname}-step{step}", *(f"{dirname}-step{step}-{n}" for n in range(2, 1000)))
+    return next(path for path in candidates if path not in taken)
 
 
 def selection_metric(trainer: pl.Trainer) -> tuple[str, str]:

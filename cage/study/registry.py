@@ -24,6 +24,12 @@ EXPERIMENTS_FILE, STUDIES_FILE, PRESETS_FILE = "experiments.yaml", "studies.yaml
 # per control step of a chunk's age (RISE's weighting), which a member's prediction interval turns into k.
 ENSEMBLE_FIELDS = ("ensemble_horizon", "ensemble_k", "ensemble_k_per_step")
 METHODS = ("cage", "dp", "rise_lite")
+# The task's scripted expert when fingerprints began to cover it: members trained on its demonstrations
+# keep the fingerprints they had, and any other expert or revision gives another.
+FINGERPRINTS_BEFORE_EXPERTS = {
+    "transport": "TransportExpert revision 3",
+    "dumping": "DumpingExpert revision 2",
+}
 
 
 class RegistryError(ValueError):
@@ -155,12 +161,16 @@ class Registry:
             "levels_file": exp.levels, "levels": levels, "trials": trials, "max_steps": preset.max_steps,
             "simulator_revision": SIMULATOR_REVISION,
         }  # fmt: skip
+        if not _builtin_levels(exp.levels):  # a built-in file changes only with SIMULATOR_REVISION
+            protocol["level_definitions"] = _level_definitions(exp.levels, levels)
+        if (expert := _expert_revision(exp.task)) != FINGERPRINTS_BEFORE_EXPERTS.get(exp.task):
+            protocol["expert"] = expert  # demonstrations of another expert are another member
         interval = INFERENCE_INTERVAL if preset.inference_interval is None else preset.inference_interval
         ensemble = exp.ensemble_at(interval)
         protocol.update(ensemble)  # only where an experiment sets them: other fingerprints stay
         if preset.inference_interval is not None:  # likewise
             protocol["inference_interval"] = preset.inference_interval
-        digest.update(json.dumps(protocol, sort_keys=True).encode())
+        digest.update(json.dumps(protocol, sort_keys=True, default=str).encode())
         return Member(
             experiment=exp,
             configs=configs,
@@ -405,3 +415,30 @@ def _study(name: str, fields: dict[str, Any], path: Path, experiments: Mapping[s
         levels=tuple(fields["levels"]),
         stages=tuple(stages) if stages else None,
     )
+
+
+def _expert_revision(task: str) -> str | None:
+    from cage.sim.experts import EXPERTS  # MuJoCo: only once a member is resolved
+
+    expert = EXPERTS.get(task)
+    return None if expert is None else f"{expert.__name__} revision {expert.revision}"
+
+
+def _builtin_levels(name: str) -> bool:
+    from cage.sim.levels import BUILTIN
+
+    return name in BUILTIN
+
+
+def _level_definitions(levels_file: str, names: Sequence[str]) -> dict[str, Any]:
+    """What the study's levels of a user's levels file set (not where the file lies): an edit is a change."""
+    import dataclasses
+
+    from cage.sim.levels import load_levels
+
+    defined = load_levels(levels_file)
+    return {
+        name: {k: v for k, v in dataclasses.asdict(defined[name]).items() if k != "source"}
+        for name in names
+        if name in defined
+    }

@@ -17,6 +17,7 @@ from pathlib import Path
 from cage import tracking
 from cage.study.runner import StudyError
 from cage.study.runs import (
+    FINGERPRINT,
     LEVELS,
     MEMBERS,
     PRESET_DESCRIPTION,
@@ -64,6 +65,10 @@ def study_tables(client, experiment_id: str, parent) -> list[TaskTable]:
         runs = sorted(by_member.get(member, []), key=lambda item: _seed_order(item[0]))
         if not runs:
             continue
+        # Replicates of one config only: a forced retrain cut off after some of its seeds must not average
+        # their runs with the old config's runs of the other seeds. The newest run's config is the member's.
+        newest = max(runs, key=lambda item: item[1].info.start_time)[1].data.tags.get(FINGERPRINT)
+        runs = [(seed, run) for seed, run in runs if run.data.tags.get(FINGERPRINT) == newest]
         tags = runs[0][1].data.tags
         task = tags.get(f"{tracking.TAG}task", "")
         stages = stage_filter or [s for s in tags.get(STAGES, "").split(",") if s]

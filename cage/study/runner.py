@@ -152,8 +152,8 @@ def run_study(
     if changed and not force:
         raise StudyError(
             f"study {name!r} ({preset}): member(s) changed since they ran: {'; '.join(changed)}. "
-            "A fingerprint covers what a member's configs set, the preset's protocol and the simulator's "
-            f"revision (now {SIMULATOR_REVISION}). "
+            "A fingerprint covers what a member's configs set, the preset's protocol, the task's scripted "
+            f"expert and the simulator's revision (now {SIMULATOR_REVISION}). "
             "Pass --force to retrain them (their old runs are kept, marked superseded)."
         )
     if parent is None:
@@ -284,6 +284,8 @@ def _run_member(
         export = next(c for c in cli.trainer.callbacks if isinstance(c, ExportPolicy)).export_dir
         if export is None:
             raise StudyError(f"{exp.name}: training ended without an exported policy")
+        # Lightning's logger ended the run FINISHED as the fit ended: until it is evaluated it is not.
+        client.update_run(run_id, status="RUNNING")
         client.set_tag(run_id, STATUS, EVALUATING)
         print(f"{progress}: evaluating at {', '.join(study.levels)} ({member.trials} trials each)")
         results = evaluate(
@@ -305,6 +307,7 @@ def _run_member(
         client.set_terminated(run_id, status="FAILED")
         raise
     client.set_tag(run_id, STATUS, DONE)
+    client.set_terminated(run_id, status="FINISHED")
     return run_id
 
 

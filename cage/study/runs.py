@@ -100,15 +100,15 @@ def end_share(client, experiment_id: str, parent_id: str, study: Study, failed: 
 def end_interrupted_runs(
     client, experiment_id: str, parent_id: str, member: Member, seed: int | None
 ) -> None:
-    """Runs of ``member`` at ``seed`` still RUNNING before it trains again were cut off (killed, out of
-    memory): a member's seed trains in one process at a time, so none of them is live. They end KILLED,
-    tagged failed."""
+    """Runs of ``member`` at ``seed`` still RUNNING, training or evaluating before it trains again were
+    cut off (killed, out of memory): a member's seed trains in one process at a time, so none of them is
+    live. They end KILLED, tagged failed. (The tag too: an older cage let Lightning end a run FINISHED
+    before its evaluation.)"""
     runs = client.search_runs(
-        [experiment_id],
-        filter_string=f"tags.`mlflow.parentRunId` = '{parent_id}' and attributes.status = 'RUNNING'",
-        max_results=10_000,
+        [experiment_id], filter_string=f"tags.`mlflow.parentRunId` = '{parent_id}'", max_results=10_000
     )
     for run in runs:
-        if (run.data.tags.get(MEMBER), run.data.tags.get(SEED)) in run_keys(member, seed):
+        cut_off = run.info.status == "RUNNING" or run.data.tags.get(STATUS) in (TRAINING, EVALUATING)
+        if cut_off and (run.data.tags.get(MEMBER), run.data.tags.get(SEED)) in run_keys(member, seed):
             client.set_tag(run.info.run_id, STATUS, FAILED)
             client.set_terminated(run.info.run_id, status="KILLED")

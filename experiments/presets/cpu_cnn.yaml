@@ -7,9 +7,12 @@ trainer:
   # The budget: 45 minutes. make demo's 100 demonstrations (90 train episodes) make 216 steps an epoch at
   # batch 32 (247 before expert revision 3's shorter episodes), which trains on ~30 % more samples a second
   # than batch 16 on 2 cores (79 against 60; the batch-16 preset: 17 epochs, 8,381 steps, in 40 minutes on
-  # a fast day, 15 in 38 to 43 on others). 20 epochs (4,320 steps) end the cosine schedule inside the
-  # guard on a slower day too: 16 to 22 minutes on a Zen 5 EPYC, 28 to 36 for 4,860 steps on an AVX2 one.
-  max_epochs: 20
+  # a fast day, 15 in 38 to 43 on others). 30 epochs (6,480 steps) take about 26 minutes at the Zen 5
+  # EPYC's 4.2 steps a second; 20 (4,320, 16 to 22 minutes) ended the cosine schedule before the fit had
+  # converged: at three training seeds 30 dropped the block in 155 / 111 L0 / L1_bg trials of 180 where 20
+  # dropped it in 134 / 92 (docs/learning-on-cpu.md, "30 epochs instead of 20"). On a slower 2-core machine
+  # (an AVX2 EPYC made 2.3 to 2.9 steps a second) the guard may end the fit before its schedule does.
+  max_epochs: 30
   max_time: "00:00:45:00"
   check_val_every_n_epoch: 5
   callbacks:
@@ -19,15 +22,15 @@ trainer:
         mode: min
         filename: best
         save_last: true
-    # Every fourth epoch's weights are kept, for `cage curve` (closed-loop success against training steps).
+    # Every sixth epoch's weights are kept, for `cage curve` (closed-loop success against training steps).
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
         filename: "step{step:06d}"
         auto_insert_metric_name: false
-        every_n_epochs: 4
+        every_n_epochs: 6
         save_top_k: -1
         # At the end of the training epoch: Lightning otherwise saves only after a validation, and
-        # validation runs every fifth epoch (an every-fourth-epoch checkpoint would fall on epoch 20 alone).
+        # validation runs every fifth epoch (an every-sixth-epoch checkpoint would fall on epoch 30 alone).
         save_on_train_epoch_end: true
     - class_path: cage.callbacks.DiffusionEMA
       init_args:

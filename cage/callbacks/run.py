@@ -178,8 +178,13 @@ def unused_artifact_path(client: Any, run_id: str, dirname: str, step: int) -> s
     """``dirname``, or ``<dirname>-step<step>`` where the run has it already (a fit resumed into its own
     run): a registered version's source is not copied, and logging over it would change its weights."""
     taken = {item.path for item in client.list_artifacts(run_id)}
-    candidates = (dirname, f"{dirname}-step{step}", *(f"{dirname}-step{step}-{n}" for n in range(2, 1000)))
-    return next(path for path in candidates if path not in taken)
+    if dirname not in taken:
+        return dirname
+    path, n = f"{dirname}-step{step}", 1
+    while path in taken:  # the same step exported again
+        n += 1
+        path = f"{dirname}-step{step}-{n}"
+    return path
 
 
 def selection_metric(trainer: pl.Trainer) -> tuple[str, str]:

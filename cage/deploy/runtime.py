@@ -218,9 +218,8 @@ def run_loop(
 def _halt(robot: Robot, gripper: Gripper, log: DeployLog) -> None:
     """Hold (after an interruption or an error), then stop the arm and the gripper: each is tried whatever
     the one before it did, and what failed is added to the log's error instead of hiding the first one."""
-    steps = [robot.stop, gripper.stop]
-    if log.stopped_by in ("interrupt", "inference", "error"):
-        steps.insert(0, robot.hold)
+    held = log.stopped_by in ("interrupt", "inference", "error")
+    steps = [robot.hold] * held + [robot.stop, gripper.stop]
     failed = []
     for halt in steps:
         try:
@@ -235,7 +234,7 @@ def _halt(robot: Robot, gripper: Gripper, log: DeployLog) -> None:
 def format_summary(summary: Mapping[str, Any]) -> str:
     """The session's summary as plain text."""
     latency, period = summary["latency_s"], summary["period_s"]
-    round_trip = summary.get("round_trip_s") or {"p95": None}
+    round_trip = summary["round_trip_s"]
     lines = [
         f"{summary['steps']} ticks ({summary['stopped_by']}), {summary['predictions']} predictions",
         f"prediction latency: mean {_ms(latency['mean'])}, p95 {_ms(latency['p95'])}, "

@@ -132,14 +132,14 @@ def export_checkpoint(
         The policy folder.
     """
     ckpt = Path(ckpt)
-    if out is not None and Path(out).exists() and not overwrite:
-        raise FileExistsError(f"{out}: exists; pass --overwrite true to replace it, or another --out")
+    if out is not None:  # refused before the checkpoint is read
+        _check_replaceable(Path(out), overwrite)
     policy, info = load_checkpoint(ckpt, weights, shards)
     step, epoch = int(info.get("global_step", 0)), int(info.get("epoch", 0))
     run_dir = ckpt.parent.parent if ckpt.parent.name == "checkpoints" else ckpt.parent
     folder = Path(out) if out is not None else run_dir / f"policy-step{step}"
-    if folder.exists() and not (folder / CONFIG_NAME).is_file():  # `--out runs/` must not delete the runs
-        raise FileExistsError(f"{folder}: exists and is not a policy folder (no {CONFIG_NAME}): not replaced")
+    if out is None:  # the checkpoint's own export: a new one replaces it
+        _check_replaceable(folder, overwrite=True)
     if not info["averaged"]:
         weights = "current"  # trained without EMA: the checkpoint's weights are the training weights
     extra = {tracking.TRAINING_STATE: tracking.training_state_text(step, epoch, weights, str(ckpt.resolve()))}
@@ -148,3 +148,14 @@ def export_checkpoint(
     if reference := info.get(tracking.CHECKPOINT_RUN_KEY):
         extra[tracking.RUN_REFERENCE] = tracking.run_reference_text(tracking.RunReference(**reference))
     return policy.save_pretrained(folder, extra_files=extra)
+
+
+def _check_replaceable(folder: Path, overwrite: bool) -> None:
+    """An existing ``folder`` is replaced only with ``overwrite``, and only if it is a policy folder
+    (`--out runs/` must not delete the runs)."""
+    if not folder.exists():
+        return
+    if not overwrite:
+        raise FileExistsError(f"{folder}: exists; pass --overwrite true to replace it, or another --out")
+    if not (folder / CONFIG_NAME).is_file():
+        raise FileExistsError(f"{folder}: exists and is not a policy folder (no {CONFIG_NAME}): not replaced")

@@ -161,8 +161,8 @@ class Registry:
             "levels_file": exp.levels, "levels": levels, "trials": trials, "max_steps": preset.max_steps,
             "simulator_revision": SIMULATOR_REVISION,
         }  # fmt: skip
-        if not _builtin_levels(exp.levels):  # a built-in file changes only with SIMULATOR_REVISION
-            protocol["level_definitions"] = _level_definitions(exp.levels, levels)
+        if (definitions := _user_level_definitions(exp.levels, levels)) is not None:
+            protocol["level_definitions"] = definitions
         if (expert := _expert_revision(exp.task)) != FINGERPRINTS_BEFORE_EXPERTS.get(exp.task):
             protocol["expert"] = expert  # demonstrations of another expert are another member
         interval = INFERENCE_INTERVAL if preset.inference_interval is None else preset.inference_interval
@@ -170,7 +170,7 @@ class Registry:
         protocol.update(ensemble)  # only where an experiment sets them: other fingerprints stay
         if preset.inference_interval is not None:  # likewise
             protocol["inference_interval"] = preset.inference_interval
-        digest.update(json.dumps(protocol, sort_keys=True, default=str).encode())
+        digest.update(json.dumps(protocol, sort_keys=True).encode())
         return Member(
             experiment=exp,
             configs=configs,
@@ -424,18 +424,15 @@ def _expert_revision(task: str) -> str | None:
     return None if expert is None else f"{expert.__name__} revision {expert.revision}"
 
 
-def _builtin_levels(name: str) -> bool:
-    from cage.sim.levels import BUILTIN
-
-    return name in BUILTIN
-
-
-def _level_definitions(levels_file: str, names: Sequence[str]) -> dict[str, Any]:
-    """What the study's levels of a user's levels file set (not where the file lies): an edit is a change."""
+def _user_level_definitions(levels_file: str, names: Sequence[str]) -> dict[str, Any] | None:
+    """What the study's levels of a user's levels file set, so that an edit to them is a change; None for a
+    built-in file, which changes only with SIMULATOR_REVISION."""
     import dataclasses
 
-    from cage.sim.levels import load_levels
+    from cage.sim.levels import BUILTIN, load_levels
 
+    if levels_file in BUILTIN:
+        return None
     defined = load_levels(levels_file)
     return {
         name: {k: v for k, v in dataclasses.asdict(defined[name]).items() if k != "source"}
